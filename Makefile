@@ -1,0 +1,29 @@
+# All set-up on a fresh machine: `make run` (the main job, default config) and `make test`.
+PYTHON ?= python3
+VENV := .venv
+PY := $(VENV)/bin/python
+STAMP := $(VENV)/.installed
+
+.PHONY: run test lint evaluate bench clean
+
+$(STAMP): pyproject.toml
+	$(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install -q --upgrade pip
+	$(PY) -m pip install -q -e ".[dev,ray]"
+	touch $(STAMP)
+
+run: $(STAMP)
+	$(PY) scripts/continual_train.py $(ARGS)
+
+evaluate: $(STAMP)
+	$(PY) scripts/evaluate.py $(ARGS)
+
+lint: $(STAMP)
+	$(PY) -m ruff check caps_rl scripts tests
+
+test: lint
+	$(PY) -m pytest $(ARGS); rc=$$?; \
+	if [ $$rc -eq 5 ]; then echo "pytest collected no tests: failing"; exit 1; fi; exit $$rc
+
+clean:
+	rm -rf $(VENV) outputs runs wandb
