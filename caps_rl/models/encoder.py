@@ -1,0 +1,398 @@
+"""VectorNet scene encoder: one polyline subgraph token per scene element, then a transformer.
+
+Token 0 is the ego; its output ``z_e^ego`` is what the CAPS quantiser clusters (paper, section
+"Context Encoder"). Padding never matters: padded points are zeroed before any layer, excluded
+from the max-pools, and padded tokens are excluded from attention through key padding masks.
+There is no positional encoding over tokens, so the ego token is invariant to the order of the
+agents and of the map polylines (only a per-type embedding tells ego/agent/map/route apart).
+
+Scene contract dims come from ``caps_rl.sim.scene`` when that module is importable; the local
+fallback constants below are copied from /work/notes/CONTRACT.md and must stay equal to it.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from tensordict import TensorDictBase
+from torch import Tensor, nn
+
+try:  # the scene module owns the contract; fall back to the contract's numbers while it is absent
+    from caps_rl.sim.scene import (
+        AGENT_FEATURES,
+        EGO_FEATURES,
+        FUTURE_STEPS,
+        MAP_FEATURES,
+        PAST_STEPS,
+        PLAN_FEATURES,
+    )
+except ImportError:  # pragma: no cover - depends on the SCENE engineer's progress
+    PAST_STEPS = 11
+    FUTURE_STEPS = 15
+    EGO_FEATURES = 7
+    AGENT_FEATURES = 9
+    MAP_FEATURES = 7
+    PLAN_FEATURES = 4
+
+SAMPLE_DT = 0.2  # [s] spacing of past frames and plan waypoints (REPLAN_DT in the contract)
+HORIZON_S = FUTURE_STEPS * SAMPLE_DT  # [s] plan horizon, used to normalise time features
+N_BOUNDARY_TYPES = 3  # map boundary type: 0 none, 1 striped, 2 continuous
+
+# Feature indices inside the contract's feature axes.
+# ego_past: x, y, cos h, sin h, speed, accel, yaw rate
+EGO_X, EGO_Y, EGO_COS, EGO_SIN, EGO_SPEED, EGO_ACCEL, EGO_YAW_RATE = range(7)
+# agents_past / agents_future: x, y, cos h, sin h, speed, length, width, is_vehicle, is_static
+AG_X, AG_Y, AG_COS, AG_SIN, AG_SPEED, AG_LENGTH, AG_WIDTH, AG_IS_VEHICLE, AG_IS_STATIC = range(9)
+# map: x, y, dx, dy, on_route, speed_limit [m/s], boundary type
+MAP_X, MAP_Y, MAP_DX, MAP_DY, MAP_ON_ROUTE, MAP_SPEED_LIMIT, MAP_BOUNDARY = range(7)
+# ego_future / expert_plan / plan: x, y, heading, speed
+PLAN_X, PLAN_Y, PLAN_HEADING, PLAN_SPEED = range(4)
+
+# Token types (index of the learned type embedding).
+TOKEN_EGO, TOKEN_AGENT, TOKEN_MAP, TOKEN_ROUTE = range(4)
+
+# Per-point input widths of the subgraphs (see the _*_points builders).
+EGO_POINT_DIM = EGO_FEATURES + 4  # + dx, dy to previous step, time, is_future
+AGENT_POINT_DIM = AGENT_FEATURES + 4  # + dx, dy to previous step, time, is_future
+MAP_POINT_DIM = (
+    2 + 2 + 1 + 1 + 1 + N_BOUNDARY_TYPES + 2
+)  # xy, dir, |d|, on_route, limit, type, next
+ROUTE_POINT_DIM = 4  # x, y, dx, dy to the next point
+
+
+def _check_positive(name: str, value, kind=int) -> None:
+    if not isinstance(value, kind) or isinstance(value, bool) or value <= 0:
+        raise ValueError(f"{name} must be a positive {kind.__name__}, got {value!r}")
+
+
+@dataclass
+class EncoderConfig:
+    """VectorNet + transformer sizes and the context switches (stage I futures, ablations)."""
+
+    d_model: int = 128
+    n_heads: int = 4
+    n_layers: int = 3  # transformer layers over tokens
+    subgraph_layers: int = 3  # VectorNet polyline subgraph depth
+    dim_feedforward: int = 256
+    dropout: float = 0.0
+    use_future: bool = False  # stage I: ego and agent polylines also carry the hindsight futures
+    use_agents: bool = True  # False: ablation `no_agents` (agent tokens removed)
+    use_map: bool = (
+        True  # False: with use_agents=False, ablation `no_agents_map` (map+route removed)
+    )
+    pos_scale: float = 20.0  # [m] positions are divided by this
+    speed_scale: float = 10.0  # [m/s] speeds are divided by this
+    accel_scale: float = 3.0  # [m/s2]
+    size_scale: float = 5.0  # [m] agent length / width
+
+    def __post_init__(self) -> None:
+        for name in ("d_model", "n_heads", "n_layers", "subgraph_layers", "dim_feedforward"):
+            _check_positive(f"EncoderConfig.{name}", getattr(self, name))
+        if self.d_model % 2:
+            raise ValueError(
+                f"EncoderConfig.d_model must be even (subgraph concat), got {self.d_model}"
+            )
+        if self.d_model % self.n_heads:
+            raise ValueError(
+                f"EncoderConfig.d_model={self.d_model} must be divisible by n_heads={self.n_heads}"
+            )
+        if not (0.0 <= self.dropout < 1.0):
+            raise ValueError(f"EncoderConfig.dropout must be in [0, 1), got {self.dropout!r}")
+        for name in ("pos_scale", "speed_scale", "accel_scale", "size_scale"):
+            value = getattr(self, name)
+            if not isinstance(value, (int, float)) or isinstance(value, bool) or value <= 0:
+                raise ValueError(f"EncoderConfig.{name} must be a positive number, got {value!r}")
+        for name in ("use_future", "use_agents", "use_map"):
+            if not isinstance(getattr(self, name), bool):
+                raise ValueError(
+                    f"EncoderConfig.{name} must be a bool, got {getattr(self, name)!r}"
+                )
+
+
+def masked_max(x: Tensor, mask: Tensor) -> Tensor:
+    """Max over dim -2 of ``x [..., P, D]`` using only points where ``mask [..., P]``; 0 if none."""
+    filled = x.masked_fill(~mask.unsqueeze(-1), float("-inf"))
+    pooled = filled.amax(dim=-2)
+    return torch.where(mask.any(dim=-1, keepdim=True), pooled, torch.zeros_like(pooled))
+
+
+def masked_max_nonneg(x: Tensor, mask: Tensor) -> Tensor:
+    """``masked_max`` for ``x >= 0`` (after a ReLU): zero-filling is then exact and cheaper.
+
+    ``max`` (not ``amax``): its backward scatters to one index instead of splitting over ties.
+    """
+    return x.masked_fill(~mask.unsqueeze(-1), 0.0).max(dim=-2).values
+
+
+def wrap_angle(a: Tensor) -> Tensor:
+    """Angle wrapped to (-pi, pi]."""
+    return torch.atan2(torch.sin(a), torch.cos(a))
+
+
+class PolylineSubgraph(nn.Module):
+    """VectorNet subgraph: ``layers`` x (shared point MLP -> masked max-pool -> concat) -> max-pool.
+
+    VectorNet feeds ``concat(h_i, maxpool(h_i))`` to the next layer's linear map. Computed here
+    as ``W_h h_i + W_p maxpool(h_i)`` (the same function) so the pooled half is projected once
+    per polyline instead of being copied to every point; and the final max-pool of
+    ``concat(h_L, maxpool(h_L))`` is ``maxpool(h_L)`` twice, so the output head reads it once.
+    """
+
+    def __init__(self, in_dim: int, d_model: int, layers: int = 3) -> None:
+        super().__init__()
+        half = d_model // 2
+        self.point_proj = nn.ModuleList(
+            nn.Linear(in_dim if i == 0 else half, half) for i in range(layers)
+        )
+        self.pool_proj = nn.ModuleList(nn.Linear(half, half, bias=False) for _ in range(layers - 1))
+        self.norms = nn.ModuleList(nn.LayerNorm(half) for _ in range(layers))
+        self.out = nn.Linear(half, d_model)
+
+    def forward(self, points: Tensor, mask: Tensor) -> Tensor:
+        """``points [..., P, F]``, ``mask [..., P]`` -> one feature per polyline ``[..., d_model]``."""
+        h = torch.where(mask.unsqueeze(-1), points, torch.zeros_like(points))
+        pooled = None
+        for i, (proj, norm) in enumerate(zip(self.point_proj, self.norms, strict=True)):
+            pre = proj(h)
+            if pooled is not None:
+                pre = pre + self.pool_proj[i - 1](pooled).unsqueeze(-2)
+            h = torch.relu(norm(pre))
+            pooled = masked_max_nonneg(h, mask)
+        return self.out(pooled)
+
+
+def _require(td: TensorDictBase, key: str, trailing: tuple[int | None, ...]) -> Tensor:
+    """Fetch ``td[key]`` and check its trailing dims (None = any size) with an error naming both."""
+    if key not in td.keys():
+        raise KeyError(f"scene TensorDict is missing key {key!r}")
+    value = td.get(key)
+    nb = td.batch_dims
+    shape = tuple(value.shape[nb:])
+    ok = len(shape) == len(trailing) and all(
+        t is None or s == t for s, t in zip(shape, trailing, strict=True)
+    )
+    if not ok:
+        raise ValueError(f"scene key {key!r} has per-sample shape {shape}, expected {trailing}")
+    return value
+
+
+def _step_deltas(xy: Tensor, mask: Tensor) -> Tensor:
+    """Displacement from the previous step along dim -2 (0 where either step is invalid)."""
+    prev = torch.cat([xy[..., :1, :], xy[..., :-1, :]], dim=-2)
+    prev_mask = torch.cat([torch.zeros_like(mask[..., :1]), mask[..., :-1]], dim=-1)
+    delta = xy - prev
+    return torch.where((mask & prev_mask).unsqueeze(-1), delta, torch.zeros_like(delta))
+
+
+def _next_deltas(xy: Tensor, mask: Tensor) -> Tensor:
+    """Displacement to the next point along dim -2 (0 where either point is invalid)."""
+    nxt = torch.cat([xy[..., 1:, :], xy[..., -1:, :]], dim=-2)
+    next_mask = torch.cat([mask[..., 1:], torch.zeros_like(mask[..., :1])], dim=-1)
+    delta = nxt - xy
+    return torch.where((mask & next_mask).unsqueeze(-1), delta, torch.zeros_like(delta))
+
+
+def _time_features(n: int, future: bool, like: Tensor) -> Tensor:
+    """Time of each step relative to now, over the plan horizon, and an is_future flag: ``[n, 2]``."""
+    steps = torch.arange(n, dtype=like.dtype, device=like.device)
+    t = (steps + 1) * SAMPLE_DT if future else (steps - (n - 1)) * SAMPLE_DT
+    flag = torch.full_like(t, 1.0 if future else 0.0)
+    return torch.stack([t / HORIZON_S, flag], dim=-1)
+
+
+class VectorNetEncoder(nn.Module):
+    """Scene TensorDict ``[B]`` -> tokens ``[B, 1 + N + M + 1, d_model]`` and their validity mask."""
+
+    def __init__(self, cfg: EncoderConfig | None = None) -> None:
+        super().__init__()
+        self.cfg = cfg = cfg or EncoderConfig()
+        d = cfg.d_model
+        self.ego_subgraph = PolylineSubgraph(EGO_POINT_DIM, d, cfg.subgraph_layers)
+        self.agent_subgraph = (
+            PolylineSubgraph(AGENT_POINT_DIM, d, cfg.subgraph_layers) if cfg.use_agents else None
+        )
+        self.map_subgraph = (
+            PolylineSubgraph(MAP_POINT_DIM, d, cfg.subgraph_layers) if cfg.use_map else None
+        )
+        self.route_subgraph = (
+            PolylineSubgraph(ROUTE_POINT_DIM, d, cfg.subgraph_layers) if cfg.use_map else None
+        )
+        self.type_embedding = nn.Embedding(4, d)
+        self.token_norm = nn.LayerNorm(d)
+        layer = nn.TransformerEncoderLayer(
+            d,
+            cfg.n_heads,
+            cfg.dim_feedforward,
+            cfg.dropout,
+            activation="gelu",
+            batch_first=True,
+            norm_first=True,
+        )
+        self.transformer = nn.TransformerEncoder(
+            layer, cfg.n_layers, norm=nn.LayerNorm(d), enable_nested_tensor=False
+        )
+
+    @property
+    def d_model(self) -> int:
+        return self.cfg.d_model
+
+    # --- 1. per-element point features -------------------------------------------------------
+    def _ego_points(self, td: TensorDictBase) -> tuple[Tensor, Tensor]:
+        cfg = self.cfg
+        past = _require(td, "ego_past", (None, EGO_FEATURES))
+        n_past = past.shape[-2]
+        past_mask = torch.ones(past.shape[:-1], dtype=torch.bool, device=past.device)
+        xy, cos_sin = past[..., :2], past[..., EGO_COS : EGO_SIN + 1]
+        speed, accel, yaw_rate = past[..., EGO_SPEED], past[..., EGO_ACCEL], past[..., EGO_YAW_RATE]
+        future_flag = False
+        if cfg.use_future:
+            fut = _require(td, "ego_future", (None, PLAN_FEATURES))
+            fut_mask = _require(td, "ego_future_mask", (fut.shape[-2],)).bool()
+            fut = torch.where(fut_mask.unsqueeze(-1), fut, torch.zeros_like(fut))
+            heading = fut[..., PLAN_HEADING]
+            # Hindsight futures carry no accel / yaw rate: difference them at 0.2 s, starting from now.
+            now_heading = torch.atan2(past[..., -1:, EGO_SIN], past[..., -1:, EGO_COS])
+            prev_heading = torch.cat([now_heading, heading[..., :-1]], dim=-1)
+            prev_speed = torch.cat([past[..., -1:, EGO_SPEED], fut[..., :-1, PLAN_SPEED]], dim=-1)
+            fut_accel = (fut[..., PLAN_SPEED] - prev_speed) / SAMPLE_DT
+            fut_yaw = wrap_angle(heading - prev_heading) / SAMPLE_DT
+            xy = torch.cat([xy, fut[..., :2]], dim=-2)
+            cos_sin = torch.cat([cos_sin, torch.stack([heading.cos(), heading.sin()], -1)], dim=-2)
+            speed = torch.cat([speed, fut[..., PLAN_SPEED]], dim=-1)
+            accel = torch.cat([accel, fut_accel], dim=-1)
+            yaw_rate = torch.cat([yaw_rate, fut_yaw], dim=-1)
+            past_mask = torch.cat([past_mask, fut_mask], dim=-1)
+            future_flag = True
+        mask = past_mask
+        time = _time_features(n_past, False, past)
+        if future_flag:
+            time = torch.cat([time, _time_features(xy.shape[-2] - n_past, True, past)], dim=0)
+        time = time.expand(*xy.shape[:-1], 2)
+        feats = torch.cat(
+            [
+                xy / cfg.pos_scale,
+                cos_sin,
+                (speed / cfg.speed_scale).unsqueeze(-1),
+                (accel / cfg.accel_scale).unsqueeze(-1),
+                yaw_rate.unsqueeze(-1),
+                _step_deltas(xy, mask) / cfg.pos_scale,
+                time,
+            ],
+            dim=-1,
+        )
+        return feats, mask
+
+    def _agent_points(self, td: TensorDictBase) -> tuple[Tensor, Tensor, Tensor]:
+        cfg = self.cfg
+        past = _require(td, "agents_past", (None, None, AGENT_FEATURES))
+        n_agents, n_past = past.shape[-3], past.shape[-2]
+        present = _require(td, "agents_mask", (n_agents,)).bool()
+        mask = _require(td, "agents_past_mask", (n_agents, n_past)).bool() & present.unsqueeze(-1)
+        feats, time = past, _time_features(n_past, False, past)
+        if cfg.use_future:
+            fut = _require(td, "agents_future", (n_agents, None, AGENT_FEATURES))
+            fut_mask = _require(td, "agents_future_mask", (n_agents, fut.shape[-2])).bool()
+            feats = torch.cat([feats, fut], dim=-2)
+            mask = torch.cat([mask, fut_mask & present.unsqueeze(-1)], dim=-1)
+            time = torch.cat([time, _time_features(fut.shape[-2], True, past)], dim=0)
+        feats = torch.where(mask.unsqueeze(-1), feats, torch.zeros_like(feats))
+        xy = feats[..., :2]
+        scale = feats.new_ones(AGENT_FEATURES)
+        scale[[AG_X, AG_Y]] = cfg.pos_scale
+        scale[AG_SPEED] = cfg.speed_scale
+        scale[[AG_LENGTH, AG_WIDTH]] = cfg.size_scale
+        out = torch.cat(
+            [feats / scale, _step_deltas(xy, mask) / cfg.pos_scale, time.expand(*xy.shape[:-1], 2)],
+            dim=-1,
+        )
+        return out, mask, present & mask.any(dim=-1)
+
+    def _map_points(self, td: TensorDictBase) -> tuple[Tensor, Tensor]:
+        cfg = self.cfg
+        m = _require(td, "map", (None, None, MAP_FEATURES))
+        mask = _require(td, "map_mask", tuple(m.shape[-3:-1])).bool()
+        m = torch.where(mask.unsqueeze(-1), m, torch.zeros_like(m))
+        xy = m[..., MAP_X : MAP_Y + 1]
+        d = m[..., MAP_DX : MAP_DY + 1]
+        d_norm = d.norm(dim=-1, keepdim=True)
+        direction = d / d_norm.clamp_min(1e-6)  # robust to dx, dy given as unit vectors or metres
+        boundary = m[..., MAP_BOUNDARY].round().long().clamp(0, N_BOUNDARY_TYPES - 1)
+        feats = torch.cat(
+            [
+                xy / cfg.pos_scale,
+                direction,
+                d_norm / cfg.pos_scale,
+                m[..., MAP_ON_ROUTE : MAP_ON_ROUTE + 1],
+                m[..., MAP_SPEED_LIMIT : MAP_SPEED_LIMIT + 1] / cfg.speed_scale,
+                nn.functional.one_hot(boundary, N_BOUNDARY_TYPES).to(m.dtype),
+                _next_deltas(xy, mask) / cfg.pos_scale,
+            ],
+            dim=-1,
+        )
+        return feats, mask
+
+    def _route_points(self, td: TensorDictBase) -> tuple[Tensor, Tensor]:
+        cfg = self.cfg
+        route = _require(td, "route", (None, 2))
+        mask = _require(td, "route_mask", (route.shape[-2],)).bool()
+        route = torch.where(mask.unsqueeze(-1), route, torch.zeros_like(route))
+        # no index feature: it would depend on the padded length; xy + direction carry the order
+        feats = torch.cat(
+            [route / cfg.pos_scale, _next_deltas(route, mask) / cfg.pos_scale], dim=-1
+        )
+        return feats, mask
+
+    # --- 2. tokens and transformer -------------------------------------------------------------
+    def forward(self, td: TensorDictBase) -> tuple[Tensor, Tensor]:
+        """Returns ``tokens [B, T, d]`` (token 0 = ego) and ``valid [B, T]`` (padded tokens False)."""
+        if td.batch_dims != 1:
+            raise ValueError(
+                f"encoder expects a scene TensorDict with batch dims [B], got {td.batch_size}"
+            )
+        ego_pts, ego_mask = self._ego_points(td)
+        tokens = [self.ego_subgraph(ego_pts, ego_mask).unsqueeze(1)]
+        types = [TOKEN_EGO]
+        valid = [torch.ones(td.batch_size[0], 1, dtype=torch.bool, device=ego_pts.device)]
+        if self.agent_subgraph is not None:
+            pts, mask, present = self._agent_points(td)
+            tokens.append(self.agent_subgraph(pts, mask))
+            types += [TOKEN_AGENT] * pts.shape[1]
+            valid.append(present)
+        if self.map_subgraph is not None:
+            pts, mask = self._map_points(td)
+            tokens.append(self.map_subgraph(pts, mask))
+            types += [TOKEN_MAP] * pts.shape[1]
+            valid.append(mask.any(dim=-1))
+            pts, mask = self._route_points(td)
+            tokens.append(self.route_subgraph(pts, mask).unsqueeze(1))
+            types.append(TOKEN_ROUTE)
+            valid.append(mask.any(dim=-1, keepdim=True))
+        x = torch.cat(tokens, dim=1)
+        valid_t = torch.cat(valid, dim=1)
+        type_ids = torch.tensor(types, device=x.device)
+        x = self.token_norm(x + self.type_embedding(type_ids))
+        x = torch.where(valid_t.unsqueeze(-1), x, torch.zeros_like(x))
+        x = self.transformer(x, src_key_padding_mask=~valid_t)
+        return x, valid_t
+
+    def encode_ego(self, td: TensorDictBase) -> Tensor:
+        """``z_e^ego [B, d_model]``: the ego token after the transformer."""
+        return self.forward(td)[0][:, 0]
+
+
+__all__ = [
+    "AGENT_FEATURES",
+    "EGO_FEATURES",
+    "FUTURE_STEPS",
+    "HORIZON_S",
+    "MAP_FEATURES",
+    "PAST_STEPS",
+    "PLAN_FEATURES",
+    "SAMPLE_DT",
+    "EncoderConfig",
+    "PolylineSubgraph",
+    "VectorNetEncoder",
+    "masked_max",
+    "wrap_angle",
+]
