@@ -109,6 +109,9 @@ def _pinned_idm() -> Iterator[None]:
 CROSSING_ANGLE = math.radians(60.0)  # [rad] a "leader" heading this far off is crossing
 
 
+BRANCH_OVERLAP_M = 10.0  # [m] lanes of two branches overlap this far past their common node
+
+
 def path_gap(follower: Vehicle, front: RoadObject) -> float | None:
     """Centre-to-centre gap from `follower` to `front` along the follower's path [m].
 
@@ -125,10 +128,11 @@ def path_gap(follower: Vehicle, front: RoadObject) -> float | None:
             nxt = route[1][:2] if len(route) > 1 else None
         elif route and route[0][0] == li[1]:
             nxt = route[0][:2]
-        if nxt is not None and nxt != lf[:2]:
-            return None  # the car ahead turns off where this one goes on
         s_f = follower.lane.local_coordinates(follower.position)[0]
         s_l = front.lane.local_coordinates(front.position)[0]
+        if nxt is not None and nxt != lf[:2] and s_l > BRANCH_OVERLAP_M:
+            return None  # the car ahead has turned off where this one goes on
+        # (just past a branch node the two branches still overlap: a car there is in the way)
         return (follower.lane.length - s_f) + s_l
     ahead = float(follower.front_distance_to(front))
     if abs(utils.wrap_to_pi(front.heading - follower.heading)) > CROSSING_ANGLE:
