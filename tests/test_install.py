@@ -3,8 +3,8 @@
 import importlib.metadata as md
 
 import torch
-from torchrl.data import LazyTensorStorage, PrioritizedSampler, TensorDictReplayBuffer
 from tensordict import TensorDict
+from torchrl.data import LazyTensorStorage, PrioritizedSampler, TensorDictReplayBuffer
 
 
 def test_pinned_versions():

@@ -1,0 +1,180 @@
+"""An evaluation run end to end: config -> scenarios -> rollouts -> suite scores -> table + JSON.
+
+``evaluate(cfg)`` is what ``scripts/evaluate.py`` calls (and what the continual trainer can call);
+the JSON is written atomically (temp file + ``os.replace``), so a crash leaves no half file.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import tempfile
+import time
+from collections.abc import Mapping, Sequence
+
+from caps_rl.eval.metrics import aggregate
+
+# (json key, header, format) of the printed table
+TABLE_COLUMNS = (
+    ("n", "n", "{:d}"),
+    ("ds", "DS", "{:.1f}"),
+    ("sr", "SR%", "{:.1f}"),
+    ("rc", "RC%", "{:.1f}"),
+    ("collisions", "coll", "{:d}"),
+    ("offroad", "offrd", "{:d}"),
+    ("timeouts", "tmout", "{:d}"),
+    ("completion_time_s", "t_done[s]", "{:.1f}"),
+    ("min_ttc_s", "minTTC[s]", "{:.2f}"),
+    ("comfort", "comf%", "{:.0f}"),
+    ("efficiency", "eff", "{:.2f}"),
+    ("errors", "err", "{:d}"),
+)
+
+
+def select_specs(
+    suite_name: str,
+    families: Sequence[str] | None = None,
+    limit: int | None = None,
+    seed: int | None = None,
+    episodes: int | None = None,
+) -> list:
+    """The suite's specs, filtered to ``families`` (kept in suite order) and cut to ``limit``."""
+    from caps_rl.sim.scenarios import suite
+
+    if suite_name == "train_mix":
+        from caps_rl.eval.config import TRAIN_MIX_EPISODES, TRAIN_MIX_SEED
+
+        n = TRAIN_MIX_EPISODES if episodes is None else episodes
+        specs = list(suite("train_mix", n_episodes=n, seed=TRAIN_MIX_SEED if seed is None else seed))
+    else:
+        specs = list(suite(suite_name))
+    if families:
+        wanted = set(families)
+        specs = [s for s in specs if s.family in wanted]
+    if limit is not None:
+        specs = specs[:limit]
+    return specs
+
+
+def _fmt(value, fmt: str) -> str:
+    if value is None or (isinstance(value, float) and not math.isfinite(value)):
+        return "-"
+    if "d" in fmt:
+        return fmt.format(int(value))
+    return fmt.format(float(value))
+
+
+def format_table(result: Mapping, title: str = "") -> str:
+    """Per-family rows then the overall row, fixed-width."""
+    names = list(result["families"]) + ["overall"]
+    width = max([len(n) for n in names] + [8])
+    cols = [(key, head, fmt, max(len(head), 6)) for key, head, fmt in TABLE_COLUMNS]
+    header = f"{'family':<{width}}  " + "  ".join(f"{h:>{w}}" for _, h, _, w in cols)
+    lines = [title] if title else []
+    lines += [header, "-" * len(header)]
+
+    def row(name: str, summary: Mapping) -> str:
+        return f"{name:<{width}}  " + "  ".join(f"{_fmt(summary.get(k), f):>{w}}" for k, _, f, w in cols)
+
+    for fam, summary in result["families"].items():
+        lines.append(row(fam, summary))
+    lines.append("-" * len(header))
+    lines.append(row("overall", result["overall"]))
+    return "\n".join(lines)
+
+
+def _json_safe(obj):
+    """NaN / inf -> None (strict JSON), numpy scalars -> Python."""
+    if isinstance(obj, dict):
+        return {str(k): _json_safe(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_json_safe(v) for v in obj]
+    if hasattr(obj, "item") and not isinstance(obj, (str, bytes)):
+        obj = obj.item()
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return None
+    return obj
+
+
+def write_json_atomic(path: str, payload) -> None:
+    """Write ``payload`` as strict JSON to ``path`` via a temp file in the same folder + os.replace."""
+    folder = os.path.dirname(os.path.abspath(path))
+    os.makedirs(folder, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=".tmp_", suffix=".json", dir=folder)
+    try:
+        with os.fdopen(fd, "w") as fh:
+            json.dump(_json_safe(payload), fh, indent=2, allow_nan=False)
+            fh.write("\n")
+            fh.flush()
+            os.fsync(fh.fileno())
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes it private; results are ordinary files
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def evaluate(cfg, print_fn=print) -> dict:
+    """Run the evaluation described by an ``EvalConfig`` (or a DictConfig of it); return the result
+    dict (``overall``, ``families``, ``scenarios``, ``config``, ``wall_time_s``) and write it to
+    ``cfg.output`` if set. ValueError on bad values (before any rollout)."""
+    from caps_rl.eval.closed_loop import run_suite
+    from caps_rl.eval.config import validate
+    from caps_rl.sim.scenarios import FAMILIES
+
+    validate(cfg)
+    specs = select_specs(cfg.suite, cfg.families, cfg.limit, cfg.seed, cfg.episodes)
+    if not specs:
+        raise ValueError(
+            f"no scenarios left: suite={cfg.suite!r} families={list(cfg.families or [])} limit={cfg.limit}"
+        )
+    driver_kwargs = {"checkpoint": cfg.checkpoint} if cfg.policy == "checkpoint" else {}
+    video_dir = _video_dir(cfg) if cfg.video else None
+    t0 = time.perf_counter()
+    rows = run_suite(
+        specs, cfg.policy, workers=cfg.workers, progress=cfg.progress, driver_kwargs=driver_kwargs,
+        video_dir=video_dir,
+    )
+    wall = time.perf_counter() - t0
+    result = aggregate(rows, family_order=FAMILIES)
+    result["scenarios"] = rows
+    result["config"] = _config_dict(cfg)
+    result["wall_time_s"] = wall
+    title = (
+        f"policy={cfg.policy} suite={cfg.suite} scenarios={len(specs)} workers={cfg.workers} "
+        f"wall={wall:.1f}s"
+    )
+    print_fn(format_table(result, title))
+    errors = [r for r in rows if r.get("status") != "ok"]
+    for r in errors[:5]:
+        print_fn(f"error in {r['family']}/{r['seed']}: {r.get('error')}")
+    if cfg.output:
+        write_json_atomic(cfg.output, result)
+        print_fn(f"wrote {cfg.output}")
+    return result
+
+
+def _config_dict(cfg) -> dict:
+    try:
+        from omegaconf import OmegaConf
+
+        if OmegaConf.is_config(cfg):
+            return OmegaConf.to_container(cfg, resolve=True)
+    except ImportError:  # pragma: no cover
+        pass
+    from dataclasses import asdict, is_dataclass
+
+    return asdict(cfg) if is_dataclass(cfg) else dict(cfg)
+
+
+def _video_dir(cfg) -> str:
+    if cfg.video_dir:
+        return cfg.video_dir
+    if cfg.output:
+        stem, _ = os.path.splitext(cfg.output)
+        return stem + "_videos"
+    return "eval_videos"
