@@ -1,0 +1,491 @@
+"""The offline CAPS pipeline as the paper runs it: expert data -> stage I -> cluster ids -> stage II.
+
+`collect_dataset(cfg)` is `scripts/collect.py`: expert-driven episodes of a suite into a buffer
+directory, saved atomically every `save_every` episodes, so a re-run with the same config continues
+where the last save left off. `train_offline(cfg)` is `scripts/train_offline.py`: load the data with
+the chosen sampler, stage I (for the CAPS variants) or k-means (endpoint, anchor), cluster ids
+written into the (live copy of the) buffer, stage II, and one checkpoint dict in `RUN/checkpoint.pt`
+(planner, optimiser, stage I model, config, counters, sampler state, cluster ids) that
+`scripts/evaluate.py policy=checkpoint checkpoint=RUN/checkpoint.pt` can drive.
+
+The config schemas are dataclasses in Hydra's ConfigStore (unknown key or wrong type: an error at
+compose time); `validate_*` check values and paths before anything is written (ConfigError, a
+ValueError naming the key).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import math
+import os
+import shutil
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+from omegaconf import MISSING, OmegaConf
+
+from caps_rl.config import ConfigError, ModelConfig, SamplerConfig
+
+COLLECT_SCHEMA = "collect_schema"
+TRAIN_OFFLINE_SCHEMA = "train_offline_schema"
+COLLECTION_KIND = "caps-rl-collection"
+ENV_RAISED = "env raised"  # EpisodeResult.error of an episode whose simulator raised
+CHECKPOINT_NAME = "checkpoint.pt"
+MAX_EPISODE_S = 20.0  # [s] longest time limit of a scenario (DESIGN section 4)
+SAMPLES_PER_EPISODE_MAX = int(math.ceil(MAX_EPISODE_S / 0.2)) + 1  # capacity bound per episode
+
+
+# --- schemas -------------------------------------------------------------------------------------
+
+
+@dataclass
+class CollectRunConfig:
+    """`scripts/collect.py`: expert episodes of a suite into a buffer directory."""
+
+    output: str = MISSING  # buffer directory (created; must be empty unless resuming or overwrite)
+    suite: str = "train_mix"  # train_mix | bench220 | quick
+    episodes: int = 200  # train_mix: episodes drawn
+    seed: int = 0  # train_mix: seed of the draw
+    families: list[str] | None = None  # keep only these families
+    limit: int | None = None  # first n scenarios after the family filter
+    workers: int = 2  # collector worker processes (0: in this process)
+    backend: str = "process"  # process | ray
+    ray_address: str | None = None
+    capacity: int | None = None  # buffer slots (default: episodes x the longest episode)
+    save_every: int = 25  # [episodes] between atomic saves (what a crash can lose)
+    max_episode_s: float | None = None  # cap on the scenarios' time limits [s] (smoke runs)
+    overwrite: bool = False  # replace a non-empty output that is not this collection
+    progress: bool = True
+
+
+@dataclass
+class Stage2Settings:
+    """Stage II of train_offline (its number of steps is the top-level `steps`)."""
+
+    batch_size: int = 64
+    lr: float = 1e-3
+    weight_decay: float = 0.0
+    grad_clip: float = 1.0
+
+
+@dataclass
+class Stage1Settings(Stage2Settings):
+    """Stage I of train_offline (caps* samplers): fit, then label the whole buffer."""
+
+    steps: int = 200
+    relabel_batch_size: int = 256  # scenes per forward pass when labelling the buffer
+
+
+@dataclass
+class TrainOfflineConfig:
+    """`scripts/train_offline.py`: stage I + cluster ids + stage II on a collected buffer."""
+
+    data: str = MISSING  # buffer directory written by scripts/collect.py (never modified)
+    output: str = MISSING  # run directory: checkpoint.pt, stats.json, config.yaml
+    steps: int = 200  # stage II steps (shorthand for stage2.steps)
+    sampler: SamplerConfig = field(default_factory=SamplerConfig)
+    model: ModelConfig = field(default_factory=ModelConfig)
+    stage1: Stage1Settings = field(default_factory=Stage1Settings)
+    stage2: Stage2Settings = field(default_factory=Stage2Settings)
+    seed: int = 0
+    device: str = "cpu"
+    threads: int = 0  # torch threads (0: leave torch's default)
+    overwrite: bool = False  # replace a non-empty output directory
+    progress: bool = True
+
+
+def register() -> None:
+    """Put both schemas in Hydra's ConfigStore (idempotent)."""
+    from hydra.core.config_store import ConfigStore
+
+    cs = ConfigStore.instance()
+    cs.store(name=COLLECT_SCHEMA, node=CollectRunConfig)
+    cs.store(name=TRAIN_OFFLINE_SCHEMA, node=TrainOfflineConfig)
+
+
+def _plain(cfg: Any) -> Any:
+    return OmegaConf.to_container(cfg, resolve=True) if OmegaConf.is_config(cfg) else cfg
+
+
+# --- paths -----------------------------------------------------------------------------------------
+
+
+def _check_output_path(key: str, value: str) -> Path:
+    if not value or not str(value).strip():
+        raise ConfigError(key, "must be a directory path, got an empty string")
+    path = Path(value).expanduser()
+    if path.exists() and not path.is_dir():
+        raise ConfigError(key, f"{str(path)!r} exists and is not a directory")
+    parent = path.absolute().parent
+    while not parent.exists():
+        parent = parent.parent
+    if not parent.is_dir() or not os.access(parent, os.W_OK):
+        raise ConfigError(key, f"cannot create {str(path)!r}: {str(parent)!r} is not a writable directory")
+    return path
+
+
+def _non_empty(path: Path) -> bool:
+    return path.is_dir() and any(path.iterdir())
+
+
+def _clean_stale(path: Path) -> None:
+    """Remove temp/scratch siblings a killed run left next to `path`."""
+    parent = path.absolute().parent
+    if not parent.is_dir():
+        return
+    for p in parent.glob(f".{path.name}.*"):
+        if p.is_dir() and (".tmp-" in p.name or ".scratch-" in p.name):
+            shutil.rmtree(p, ignore_errors=True)
+
+
+# --- collect ---------------------------------------------------------------------------------------
+
+
+def select_collect_specs(cfg: CollectRunConfig) -> list:
+    from caps_rl.eval.report import select_specs
+
+    return select_specs(cfg.suite, cfg.families, cfg.limit, seed=cfg.seed, episodes=cfg.episodes)
+
+
+def validate_collect(cfg: CollectRunConfig) -> None:
+    from caps_rl.data.collect import BACKENDS
+    from caps_rl.sim.scenarios import FAMILIES, SUITES
+
+    if cfg.suite not in SUITES:
+        raise ConfigError("suite", f"unknown suite {cfg.suite!r}; valid: {', '.join(SUITES)}")
+    if cfg.episodes < 1:
+        raise ConfigError("episodes", f"must be >= 1, got {cfg.episodes}")
+    if cfg.seed < 0:
+        raise ConfigError("seed", f"must be >= 0, got {cfg.seed}")
+    if cfg.families is not None:
+        bad = [f for f in cfg.families if f not in FAMILIES]
+        if bad or not cfg.families:
+            raise ConfigError("families", f"unknown family {bad[0] if bad else '[]'!r}; valid: {', '.join(FAMILIES)}")
+    if cfg.limit is not None and cfg.limit < 1:
+        raise ConfigError("limit", f"must be >= 1 (or null), got {cfg.limit}")
+    if cfg.workers < 0:
+        raise ConfigError("workers", f"must be >= 0, got {cfg.workers}")
+    if cfg.backend not in BACKENDS:
+        raise ConfigError("backend", f"unknown backend {cfg.backend!r}; valid: {', '.join(BACKENDS)}")
+    if cfg.backend == "ray" and cfg.workers < 1:
+        raise ConfigError("workers", "backend=ray needs workers >= 1")
+    if cfg.capacity is not None and cfg.capacity < 1:
+        raise ConfigError("capacity", f"must be >= 1 (or null), got {cfg.capacity}")
+    if cfg.max_episode_s is not None and cfg.max_episode_s <= 0:
+        raise ConfigError("max_episode_s", f"must be > 0 (or null), got {cfg.max_episode_s}")
+    if cfg.save_every < 1:
+        raise ConfigError("save_every", f"must be >= 1, got {cfg.save_every}")
+    _check_output_path("output", cfg.output)
+
+
+def _collection_key(cfg: CollectRunConfig, specs: list) -> dict:
+    """What must match for a re-run to continue a collection."""
+    return {
+        "suite": cfg.suite,
+        "episodes": cfg.episodes,
+        "seed": cfg.seed,
+        "families": list(cfg.families) if cfg.families else None,
+        "limit": cfg.limit,
+        "max_episode_s": cfg.max_episode_s,
+        "specs": [[s.family, int(s.seed)] for s in specs],
+    }
+
+
+def collect_dataset(cfg: Any) -> dict:
+    """Run `scripts/collect.py`; returns the collection summary (also printed by the script)."""
+    from caps_rl.data.buffer import (
+        add_samples,
+        is_buffer_dir,
+        load_buffer,
+        make_buffer,
+        read_manifest,
+        save_buffer,
+        scratch_for,
+    )
+    from caps_rl.data.collect import CollectConfig, CollectStats, EpisodeCollector
+
+    cfg = cfg if isinstance(cfg, CollectRunConfig) else CollectRunConfig(**_plain(cfg))
+    validate_collect(cfg)
+    specs = select_collect_specs(cfg)
+    if not specs:
+        raise ConfigError("families", "the suite / families / limit selection holds no scenario")
+    key = _collection_key(cfg, specs)
+    out = _check_output_path("output", cfg.output)
+    _clean_stale(out)
+    done: list[int] = []
+    dropped: dict[str, str] = {}
+    refused = 0
+    resumed = False
+    if _non_empty(out) or is_buffer_dir(out):  # (a save killed between its renames leaves `.out.old`)
+        meta = read_manifest(out).get("meta", {}) if is_buffer_dir(out) else {}
+        same = meta.get("kind") == COLLECTION_KIND and meta.get("key") == key
+        if same and not cfg.overwrite:
+            resumed = True
+            done = [int(e) for e in meta.get("done", [])]
+            # episodes whose env raised stay dropped (deterministic); lost frames are retried
+            dropped = {e: why for e, why in meta.get("dropped", {}).items() if why.startswith(ENV_RAISED)}
+            refused = int(meta.get("refused", 0))
+        elif not cfg.overwrite:
+            what = "a collection with another config" if meta.get("kind") == COLLECTION_KIND else "not a collection"
+            raise ConfigError(
+                "output",
+                f"{str(out)!r} exists and is not empty ({what}); pass overwrite=true to replace it or "
+                "choose another output",
+            )
+        else:
+            shutil.rmtree(out, ignore_errors=True)
+    finished = set(done) | {int(e) for e in dropped}
+    todo = [(i, s) for i, s in enumerate(specs) if i not in finished]
+    capacity = cfg.capacity or len(specs) * SAMPLES_PER_EPISODE_MAX
+    scratch = scratch_for(out)
+    try:
+        if resumed:
+            rb, _ = load_buffer(out, scratch_dir=scratch)
+            capacity = rb.storage.max_size
+        else:
+            rb = make_buffer(capacity, scratch_dir=scratch)
+
+        def save() -> None:
+            meta = {
+                "kind": COLLECTION_KIND,
+                "key": key,
+                "done": sorted(done),
+                "dropped": dropped,
+                "refused": refused,
+                "samples": len(rb),
+                "config": asdict(cfg),
+            }
+            save_buffer(rb, out, meta)
+
+        stats = CollectStats()
+        t0 = time.perf_counter()
+        if todo:
+            ccfg = CollectConfig(
+                workers=cfg.workers, backend=cfg.backend, ray_address=cfg.ray_address, beta=1.0,
+                seed=cfg.seed, progress=cfg.progress, max_episode_s=cfg.max_episode_s,
+            )
+            since_save = 0
+            with EpisodeCollector(ccfg) as collector, _save_on_interrupt(save):
+                for result in collector.collect([s for _, s in todo], episode_ids=[i for i, _ in todo], stats=stats):
+                    if result.samples is None:
+                        dropped[str(result.episode)] = result.error or "dropped"
+                    else:
+                        if len(rb) + result.steps > capacity:
+                            save()
+                            raise ConfigError(
+                                "capacity", f"{capacity} slots are full after {len(done)} episodes; raise capacity"
+                            )
+                        refused += add_samples(rb, result.samples).refused
+                        done.append(result.episode)
+                    since_save += 1
+                    if since_save >= cfg.save_every:
+                        save()
+                        since_save = 0
+        save()
+        wall = time.perf_counter() - t0
+    finally:
+        shutil.rmtree(scratch, ignore_errors=True)
+    summary = {
+        "output": str(out),
+        "resumed": resumed,
+        "episodes_total": len(specs),
+        "episodes_done": len(done),
+        "episodes_dropped": len(dropped),
+        "samples": read_manifest(out)["len"],
+        "refused": refused,
+        "this_run": {**stats.as_dict(), "wall_s": wall},
+    }
+    return summary
+
+
+@contextlib.contextmanager
+def _save_on_interrupt(save):
+    """Ctrl-C during collection: save what is complete, then stop."""
+    try:
+        yield
+    except KeyboardInterrupt:
+        save()
+        raise
+
+
+# --- train offline ---------------------------------------------------------------------------------
+
+
+def validate_train_offline(cfg: TrainOfflineConfig) -> None:
+    from caps_rl.clustering.registry import NAMES
+    from caps_rl.data.buffer import is_buffer_dir
+
+    if not cfg.data or not is_buffer_dir(cfg.data):
+        raise ConfigError("data", f"{cfg.data!r} is not a buffer directory written by scripts/collect.py")
+    if cfg.sampler.name not in NAMES:
+        raise ConfigError("sampler.name", f"unknown sampler {cfg.sampler.name!r}; valid: {', '.join(NAMES)}")
+    for key, value in (("steps", cfg.steps), ("stage1.steps", cfg.stage1.steps)):
+        if value < 0:
+            raise ConfigError(key, f"must be >= 0, got {value}")
+    for stage in ("stage1", "stage2"):
+        sc = getattr(cfg, stage)
+        for name in ("batch_size", "relabel_batch_size"):
+            if hasattr(sc, name) and getattr(sc, name) < 1:
+                raise ConfigError(f"{stage}.{name}", f"must be >= 1, got {getattr(sc, name)}")
+        for name in ("lr", "weight_decay", "grad_clip"):
+            if getattr(sc, name) < 0:
+                raise ConfigError(f"{stage}.{name}", f"must be >= 0, got {getattr(sc, name)}")
+    if cfg.sampler.num_clusters < 1:
+        raise ConfigError("sampler.num_clusters", f"must be >= 1, got {cfg.sampler.num_clusters}")
+    if cfg.sampler.alpha < 0 or cfg.sampler.beta < 0:
+        raise ConfigError("sampler.alpha", f"alpha and beta must be >= 0, got {cfg.sampler.alpha}, {cfg.sampler.beta}")
+    if cfg.threads < 0:
+        raise ConfigError("threads", f"must be >= 0, got {cfg.threads}")
+    out = _check_output_path("output", cfg.output)
+    if Path(cfg.data).absolute() == out.absolute():
+        raise ConfigError("output", "must not be the data directory")
+    if _non_empty(out) and not cfg.overwrite:
+        raise ConfigError("output", f"{str(out)!r} exists and is not empty; pass overwrite=true or choose another")
+
+
+def _model_configs(cfg: TrainOfflineConfig, variant: str | None):
+    """(Stage1Config or None, PlannerConfig) from the shared model sizes."""
+    from dataclasses import replace
+
+    from caps_rl.models.planner import PlannerConfig, Stage1Config
+
+    m = cfg.model
+    planner_cfg = PlannerConfig(encoder=replace(m.encoder, use_future=False), decoder=m.decoder)
+    stage1_cfg = None
+    if variant is not None:
+        stage1_cfg = Stage1Config.variant(
+            variant,
+            encoder=replace(m.encoder, use_future=True),
+            decoder=m.decoder,
+            vq=replace(m.vq, n_codes=cfg.sampler.num_clusters),
+            vq_weight=m.vq_weight,
+        )
+    return stage1_cfg, planner_cfg
+
+
+def _to_object(cfg: Any) -> TrainOfflineConfig:
+    if isinstance(cfg, TrainOfflineConfig):
+        return cfg
+    if OmegaConf.is_config(cfg):
+        try:
+            return OmegaConf.to_object(cfg)
+        except (ValueError, TypeError) as exc:  # a model dataclass' __post_init__ range check
+            raise ConfigError("model", str(exc)) from exc
+    return OmegaConf.to_object(OmegaConf.merge(OmegaConf.structured(TrainOfflineConfig), cfg))
+
+
+def train_offline(cfg: Any) -> dict:
+    """Run `scripts/train_offline.py`; returns the run summary (stats of both stages, paths)."""
+    import torch
+
+    from caps_rl.clustering import make_sampler
+    from caps_rl.data.buffer import load_buffer, scratch_for, stored_column
+    from caps_rl.models.planner import Planner, Stage1Model
+    from caps_rl.train.common import make_optimizer
+    from caps_rl.train.stage1 import Stage1RunConfig, run_stage1
+    from caps_rl.train.stage2 import Stage2RunConfig, planner_entries, run_stage2, save_checkpoint
+
+    raw = cfg
+    cfg = _to_object(cfg)
+    validate_train_offline(cfg)
+    out = _check_output_path("output", cfg.output)
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
+    torch.manual_seed(cfg.seed)
+    sc = cfg.sampler
+    strategy = None
+    t_start = time.perf_counter()
+    scratch = scratch_for(out)
+    try:
+        from caps_rl.data.buffer import read_manifest
+
+        manifest = read_manifest(cfg.data)
+        if manifest["len"] == 0:
+            raise ConfigError("data", f"{cfg.data!r} holds no samples")
+        strategy = make_sampler(
+            sc.name, manifest["capacity"], num_clusters=sc.num_clusters, alpha=sc.alpha, beta=sc.beta,
+            weighting=sc.weighting, unlabelled_priority=sc.unlabelled_priority,
+            effective_number_beta=sc.effective_number_beta, per_alpha=sc.per_alpha, per_beta=sc.per_beta,
+            per_eps=sc.per_eps, seed=cfg.seed,
+        )
+        stage1_cfg, planner_cfg = _model_configs(cfg, strategy.stage1_variant)
+        rb, data_meta = load_buffer(
+            cfg.data, sampler=strategy.sampler, batch_size=cfg.stage2.batch_size, scratch_dir=scratch
+        )
+        if _non_empty(out):  # overwrite=true (validated)
+            shutil.rmtree(out)
+        out.mkdir(parents=True, exist_ok=True)
+        stats: dict[str, Any] = {"samples": len(rb), "sampler": sc.name}
+        stage1_model = stage1_opt = None
+        s1 = asdict(cfg.stage1)
+        common = dict(device=cfg.device, progress=cfg.progress, seed=cfg.seed)
+        if strategy.needs_stage1:
+            stage1_model = Stage1Model(stage1_cfg)
+            run1 = Stage1RunConfig(**{k: s1[k] for k in s1}, **common)
+            stage1_opt = make_optimizer(stage1_model, run1)
+            stats["stage1"] = run_stage1(stage1_model, rb, run1, optimizer=stage1_opt, strategy=strategy)
+        else:
+            t0 = time.perf_counter()
+            stats["clustering"] = {**strategy.recluster(rb, progress=cfg.progress), "wall_s": time.perf_counter() - t0}
+        torch.manual_seed(cfg.seed)
+        planner = Planner(planner_cfg)
+        s2 = {**asdict(cfg.stage2), "steps": cfg.steps}
+        run2 = Stage2RunConfig(**s2, **common)
+        optimizer = make_optimizer(planner, run2)
+        stats["stage2"] = run_stage2(planner, optimizer, rb, run2, strategy=strategy)
+        if strategy.labels is not None:
+            stats["sampler_stats"] = _sampler_scalars(strategy.sampler)
+        stats["wall_s"] = time.perf_counter() - t_start
+        config = _plain(raw) if OmegaConf.is_config(raw) else asdict(cfg)
+        checkpoint = {
+            **planner_entries(planner),
+            "optimizer": optimizer.state_dict(),
+            "stage1_cfg": asdict(stage1_cfg) if stage1_cfg is not None else None,
+            "stage1": stage1_model.state_dict() if stage1_model is not None else None,
+            "stage1_optimizer": stage1_opt.state_dict() if stage1_opt is not None else None,
+            "config": config,
+            "counters": {
+                "stage1_steps": cfg.stage1.steps if stage1_model is not None else 0,
+                "stage2_steps": cfg.steps,
+                "samples": len(rb),
+                "data": str(Path(cfg.data).absolute()),
+            },
+            "sampler": {
+                "name": sc.name,
+                "state": strategy.sampler.state_dict(),
+                "strategy": strategy.state_dict(),
+            },
+            "cluster_ids": stored_column(rb, "cluster_id"),
+            "stats": stats,
+        }
+        path = save_checkpoint(out / CHECKPOINT_NAME, checkpoint)
+        with open(out / "stats.json", "w") as f:
+            json.dump(stats, f, indent=1, default=float)
+        OmegaConf.save(OmegaConf.create(config), out / "config.yaml")
+    finally:
+        shutil.rmtree(scratch, ignore_errors=True)
+    return {"checkpoint": str(path), **stats}
+
+
+def _sampler_scalars(sampler) -> dict[str, float]:
+    stats = getattr(sampler, "stats", None)
+    if stats is None:
+        return {}
+    return {k: v for k, v in stats().items() if not isinstance(v, list)}
+
+
+__all__ = [
+    "CHECKPOINT_NAME",
+    "CollectRunConfig",
+    "Stage1Settings",
+    "Stage2Settings",
+    "TrainOfflineConfig",
+    "collect_dataset",
+    "register",
+    "train_offline",
+    "validate_collect",
+    "validate_train_offline",
+]

@@ -1,0 +1,185 @@
+"""Stage II: imitation of the expert's plan with the chosen sampler's draws; planner checkpoints.
+
+Each step draws a batch through the buffer's sampler (CAPS, a baseline, PER or uniform), weights the
+per-sample imitation loss by the sampler's importance weights (`priority_weight`) when it attaches
+them, steps the optimiser, and lets the strategy react (PER: priorities := the per-sample loss of
+the drawn samples). The time spent drawing is measured apart from the time spent training, so the
+cost of a sampler can be read in the same loop (`sample_s` against `train_s`).
+"""
+
+from __future__ import annotations
+
+import os
+import time
+import warnings
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from caps_rl.train.common import StageRunConfig, clip_and_step, make_optimizer, resolve, seed_buffer
+from caps_rl.train.losses import (
+    PLANNER_KEYS,
+    DrawStats,
+    finite_or_raise,
+    importance_weights,
+    model_batch,
+)
+
+LOG_KEYS = ("loss", "tnt_target", "tnt_offset", "tnt_traj", "tnt_score")
+PLANNER_FORMAT = "caps-rl-planner/1"
+
+
+@dataclass
+class Stage2RunConfig(StageRunConfig):
+    steps: int = 200
+    batch_size: int = 64
+    use_weights: bool = True  # apply the sampler's importance weights when present
+
+
+def run_stage2(planner, optimizer, buffer, cfg=None, *, strategy=None) -> dict[str, float]:
+    """Train `planner` (a `Planner`) `cfg.steps` steps on the buffer sampler's draws.
+
+    optimizer: the caller's (None: a fresh AdamW with cfg.lr). strategy: the `SamplingStrategy`
+    (its `after_step` updates PER priorities); without one, a `PrioritizedSampler` still gets its
+    priorities from the loss. Returns scalars: mean / first / last loss, samples/s, sampling and
+    training time, and what was drawn (rare-family share, critical share, family shares ...).
+    """
+    cfg = resolve(cfg, Stage2RunConfig)
+    if len(buffer) == 0:
+        raise ValueError("run_stage2: the buffer is empty")
+    device = torch.device(cfg.device)
+    planner.to(device).train()
+    optimizer = optimizer or make_optimizer(planner, cfg)
+    seed_buffer(buffer, cfg.seed)
+    after_step = strategy.after_step if strategy is not None else _default_after_step(buffer)
+    from tqdm import tqdm
+
+    draws = DrawStats()
+    sums: dict[str, float] = {}
+    first = last = float("nan")
+    sample_s = train_s = 0.0
+    bar = tqdm(range(cfg.steps), desc="stage II", unit="step", disable=not cfg.progress, dynamic_ncols=True)
+    for step in bar:
+        t0 = time.perf_counter()
+        batch = _draw(buffer, cfg.batch_size)
+        t1 = time.perf_counter()
+        weights = importance_weights(batch, cfg.use_weights)
+        out = planner(model_batch(batch, PLANNER_KEYS, device), weights=None if weights is None else weights.to(device))
+        finite_or_raise(out["loss"], step, "stage II")
+        optimizer.zero_grad(set_to_none=True)
+        out["loss"].backward()
+        grad_norm = clip_and_step(planner, optimizer, cfg.grad_clip)
+        after_step(buffer, batch, out["per_sample_loss"])
+        t2 = time.perf_counter()
+        sample_s += t1 - t0
+        train_s += t2 - t1
+        draws.add(batch, weights)
+        loss = float(out["loss"].detach())
+        first = loss if step == 0 else first
+        last = loss
+        for k in LOG_KEYS:
+            if k in out:
+                sums[k] = sums.get(k, 0.0) + float(out[k].detach())
+        sums["grad_norm"] = sums.get("grad_norm", 0.0) + grad_norm
+        if step % 10 == 0:
+            bar.set_postfix(loss=f"{loss:.3f}")
+    bar.close()
+    steps = max(cfg.steps, 1)
+    wall = sample_s + train_s
+    stats = {k: v / steps for k, v in sums.items()}
+    stats.update(
+        steps=cfg.steps,
+        loss_first=first,
+        loss_last=last,
+        sample_s=sample_s,
+        train_s=train_s,
+        sample_time_share=sample_s / wall if wall > 0 else 0.0,
+        samples_per_s=cfg.steps * cfg.batch_size / wall if wall > 0 else 0.0,
+    )
+    stats.update({f"draw/{k}": v for k, v in draws.as_dict().items()})
+    return stats
+
+
+def _draw(buffer, batch_size: int):
+    """A batch of `batch_size` through the buffer's sampler (whatever batch size the buffer has)."""
+    if getattr(buffer, "_batch_size", None) == batch_size:
+        return buffer.sample()
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message="Got conflicting batch_sizes")
+        return buffer.sample(batch_size)
+
+
+def _default_after_step(buffer):
+    from torchrl.data import PrioritizedSampler
+
+    if isinstance(buffer.sampler, PrioritizedSampler):
+        from caps_rl.clustering.per import update_loss_priority
+
+        return lambda rb, batch, loss: update_loss_priority(rb, batch.get("index"), loss)
+    return lambda rb, batch, loss: None
+
+
+# --- planner checkpoints ----------------------------------------------------------------------------
+
+
+def planner_config_from_dict(d: dict):
+    """`PlannerConfig` back from `dataclasses.asdict` (as stored in checkpoints)."""
+    from caps_rl.models.decoder import DecoderConfig
+    from caps_rl.models.encoder import EncoderConfig
+    from caps_rl.models.planner import PlannerConfig
+
+    dec = dict(d["decoder"])
+    dec["offroad_check_steps"] = tuple(dec.get("offroad_check_steps", DecoderConfig.offroad_check_steps))
+    return PlannerConfig(encoder=EncoderConfig(**d["encoder"]), decoder=DecoderConfig(**dec),
+                         target_key=d.get("target_key", "expert_plan"))
+
+
+def stage1_config_from_dict(d: dict):
+    """`Stage1Config` back from `dataclasses.asdict`."""
+    from caps_rl.models.decoder import DecoderConfig
+    from caps_rl.models.encoder import EncoderConfig
+    from caps_rl.models.planner import Stage1Config
+    from caps_rl.models.vq import VQConfig
+
+    dec = dict(d["decoder"])
+    dec["offroad_check_steps"] = tuple(dec.get("offroad_check_steps", DecoderConfig.offroad_check_steps))
+    return Stage1Config(encoder=EncoderConfig(**d["encoder"]), decoder=DecoderConfig(**dec),
+                        vq=VQConfig(**d["vq"]), vq_weight=d.get("vq_weight", 1.0))
+
+
+def planner_entries(planner) -> dict[str, Any]:
+    """The entries of a checkpoint dict that `load_planner` reads (merge them into any checkpoint)."""
+    return {
+        "format": PLANNER_FORMAT,
+        "planner_cfg": asdict(planner.cfg),
+        "planner": {k: v.detach().cpu() for k, v in planner.state_dict().items()},
+    }
+
+
+def save_checkpoint(path: str | os.PathLike, checkpoint: dict[str, Any]) -> Path:
+    """`torch.save` to a temp file next to `path`, then rename: never a half-written checkpoint."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    torch.save(checkpoint, tmp)
+    os.replace(tmp, path)
+    return path
+
+
+def load_planner(path: str | os.PathLike, map_location: str | torch.device = "cpu"):
+    """The `Planner` of a checkpoint written with `planner_entries` (train_offline, the trainer), in eval mode."""
+    from caps_rl.models.planner import Planner
+
+    if not os.path.isfile(path):
+        raise ValueError(f"checkpoint {str(path)!r}: no such file")
+    ckpt = torch.load(path, map_location=map_location, weights_only=False)
+    if not isinstance(ckpt, dict) or ckpt.get("format") != PLANNER_FORMAT or "planner" not in ckpt:
+        raise ValueError(
+            f"checkpoint {str(path)!r} is not a caps-rl planner checkpoint (format {PLANNER_FORMAT!r}, "
+            "keys planner_cfg + planner)"
+        )
+    planner = Planner(planner_config_from_dict(ckpt["planner_cfg"]))
+    planner.load_state_dict(ckpt["planner"])
+    return planner.eval()

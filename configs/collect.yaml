@@ -1,0 +1,28 @@
+# scripts/collect.py: expert-driven episodes of a suite into a TorchRL buffer directory.
+# Schema (types, unknown keys = error): caps_rl/train/offline.py::CollectRunConfig.
+#   python scripts/collect.py suite=train_mix episodes=300 workers=2 output=data/train_mix
+defaults:
+  - collect_schema
+  - _self_
+  - override hydra/job_logging: none
+  - override hydra/hydra_logging: none
+
+output: ???               # buffer directory (re-run the same command to resume)
+suite: train_mix          # train_mix | bench220 | quick
+episodes: 200             # train_mix: episodes drawn (seed below)
+seed: 0
+families: null            # e.g. [cruise,cut_in]
+limit: null
+workers: 2                # 0 = in this process
+backend: process          # process | ray (local Ray instance unless ray_address)
+ray_address: null
+capacity: null            # null: episodes x the longest episode (101 samples)
+save_every: 25            # [episodes] between atomic saves
+max_episode_s: null       # cap on the scenarios' time limits [s] (smoke runs); null = theirs
+overwrite: false
+progress: true
+
+hydra:
+  run:
+    dir: .
+  output_subdir: null

@@ -1,0 +1,2 @@
+# Baseline: TorchRL RandomSampler (every stored sample equally likely).
+name: uniform

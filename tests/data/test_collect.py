@@ -1,0 +1,182 @@
+"""DAgger collection: complete hindsight-filled episodes from worker processes, failures contained."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from tensordict import TensorDict
+
+from caps_rl.data.collect import (
+    CollectConfig,
+    CollectStats,
+    EpisodeAssembler,
+    EpisodeCollector,
+    collect_episodes,
+    expert_drives,
+)
+from caps_rl.data.synthetic import tiny_planner_config
+from caps_rl.models.planner import Planner
+from caps_rl.sim.scenarios import Scenario, ScenarioSpec, suite
+from caps_rl.sim.scene import SCENE_KEYS, empty_scene
+
+SHORT_S = 1.6  # [s] episodes cut to 8 samples (the time limit truncates)
+
+
+def check_episode(ep: TensorDict, episode_id: int) -> None:
+    n = ep.batch_size[0]
+    assert 1 <= n <= round(SHORT_S / 0.2)
+    assert set(SCENE_KEYS) <= set(ep.keys())
+    assert ep["meta", "episode"].eq(episode_id).all()
+    assert torch.equal(ep["meta", "step"], torch.arange(n))
+    # hindsight: sample k sees min(15, n - k) future steps (the final observation gives the last one)
+    assert ep["ego_future_mask"].sum(-1).tolist() == [min(15, n - k) for k in range(n)]
+    for k in range(n - 1):  # step 1 of sample k is where sample k + 1 stands, at its speed
+        nxt = ep["ego_past"][k + 1]
+        assert float(ep["ego_future"][k, 0, 3]) == pytest.approx(float(nxt[-1, 4]), abs=1e-4)
+        assert float(ep["ego_future"][k, 0, :2].norm()) == pytest.approx(float(nxt[-2, :2].norm()), abs=1e-3)
+    assert bool(ep["expert_plan"].abs().sum(-1).sum(-1).gt(0).all())  # every state labelled
+
+
+def test_two_workers_collect_two_short_hindsight_filled_episodes():
+    specs = suite("train_mix", n_episodes=2, seed=0)
+    cfg = CollectConfig(workers=2, progress=False, max_episode_s=SHORT_S)
+    episodes, stats = collect_episodes(specs, cfg=cfg, episode_ids=[5, 9])
+    assert [int(e["meta", "episode"][0]) for e in episodes] == [5, 9]
+    for ep, spec, eid in zip(episodes, specs, (5, 9), strict=True):
+        check_episode(ep, eid)
+        assert int(ep["meta", "seed"][0]) == spec.seed
+        assert ep["expert_driven"].all()
+    assert stats.episodes == 2 and stats.dropped == 0 and stats.expert_episodes == 2
+    assert stats.samples == sum(e.batch_size[0] for e in episodes)
+    # the same jobs in this process give the same samples (workers do not change the data)
+    local, _ = collect_episodes(specs, cfg=CollectConfig(workers=0, progress=False, max_episode_s=SHORT_S),
+                                episode_ids=[5, 9])
+    for a, b in zip(episodes, local, strict=True):
+        assert torch.allclose(a["ego_past"], b["ego_past"], atol=1e-2)
+        assert torch.allclose(a["expert_plan"], b["expert_plan"], atol=1e-2)
+
+
+class FlakyScenario(Scenario):
+    """Raises when built for seed 1 and in its 3rd step for seed 2 (a simulator bug, say)."""
+
+    def __init__(self, spec: ScenarioSpec) -> None:
+        if spec.seed == 1:
+            raise RuntimeError("broken reset")
+        self._steps = 0
+        super().__init__(spec)
+
+    def step(self, accel: float, steer: float) -> None:
+        self._steps += 1
+        if self.spec.seed == 2 and self._steps == 3:
+            raise FloatingPointError("broken step")
+        super().step(accel, steer)
+
+
+def test_env_errors_drop_the_episode_and_collection_goes_on(capfd):
+    specs = [ScenarioSpec("cruise", s) for s in (0, 1, 2, 3)]
+    cfg = CollectConfig(workers=0, progress=False, max_episode_s=SHORT_S)
+    stats = CollectStats()
+    with EpisodeCollector(cfg, env_kwargs={"scenario_factory": FlakyScenario}) as collector:
+        results = {r.episode: r for r in collector.collect(specs, stats=stats)}
+    assert sorted(results) == [0, 1, 2, 3]
+    assert results[1].samples is None and results[2].samples is None
+    for e in (0, 3):
+        check_episode(results[e].samples, e)
+    assert stats.dropped == 2 and stats.episodes == 2 and len(stats.errors) == 2
+    err = capfd.readouterr().err
+    assert "broken reset" in err and "broken step" in err
+
+
+def test_learner_drives_when_beta_is_zero_and_states_keep_expert_labels():
+    torch.manual_seed(0)
+    planner = Planner(tiny_planner_config())
+    specs = [ScenarioSpec("cruise", 4)]
+    cfg = CollectConfig(workers=0, progress=False, max_episode_s=1.0)
+    with EpisodeCollector(cfg, planner_cfg=planner.cfg) as collector:
+        stats = CollectStats()
+        (res,) = list(collector.collect(specs, beta=0.0, planner=planner, stats=stats))
+        assert res.samples is not None and not res.expert_driven
+        assert not bool(res.samples["expert_driven"].any())
+        assert bool(res.samples["expert_plan"].abs().sum().gt(0))
+        assert stats.learner_episodes == 1 and stats.as_dict()["expert_share"] == 0.0
+        # new weights: a second call publishes version 2 and the policy loads it
+        for p in planner.parameters():
+            p.data.add_(0.01)
+        (res2,) = list(collector.collect(specs, episode_ids=[1], beta=0.0, planner=planner))
+        assert collector.version == 2 and res2.samples is not None
+    with pytest.raises(ValueError, match="needs a learned planner"):
+        next(EpisodeCollector(cfg).collect(specs, beta=0.5))
+
+
+def test_dagger_draw_is_deterministic_with_probability_beta():
+    draws = np.array([expert_drives(e, 0.3, seed=7) for e in range(2000)])
+    assert abs(draws.mean() - 0.3) < 0.04
+    assert (draws == np.array([expert_drives(e, 0.3, seed=7) for e in range(2000)])).all()
+    assert all(expert_drives(e, 1.0) for e in range(50)) and not any(expert_drives(e, 0.0) for e in range(50))
+
+
+def fake_frames(episode: int, steps: list[int], last: int, worker: int = 0) -> TensorDict:
+    """Collector-like frames of one episode (root scene + next) from `worker`, done on step `last`."""
+    n = len(steps)
+    td = empty_scene().expand(n).clone()
+    td["collect_worker"] = torch.full((n,), worker)
+    td["meta", "episode"] = torch.full((n,), episode)
+    td["meta", "step"] = torch.tensor(steps)
+    td["ego_past"][..., 2] = 1.0
+    td["ego_past"][..., 4] = torch.tensor(steps).float()[:, None]
+    td["expert_driven"] = torch.ones(n, dtype=torch.bool)
+    td["info"] = TensorDict({"error": torch.zeros(n, dtype=torch.bool)}, [n])
+    nxt = td.select(*SCENE_KEYS).clone()
+    nxt["meta", "step"] = td["meta", "step"] + 1
+    nxt["ego_past"][..., 4] = nxt["meta", "step"].float()[:, None]
+    nxt["done"] = (td["meta", "step"] == last)[:, None]
+    nxt["info"] = TensorDict({"error": torch.zeros(n, dtype=torch.bool), "completed": nxt["done"][:, 0],
+                              "collided": torch.zeros(n, dtype=torch.bool),
+                              "offroad": torch.zeros(n, dtype=torch.bool)}, [n])
+    td["next"] = nxt
+    return td
+
+
+def test_assembler_rebuilds_interleaved_episodes():
+    drain = fake_frames(-1, [0, 0], last=0, worker=2)
+    a1, a2 = fake_frames(5, [0, 1, 2], last=4), fake_frames(5, [3, 4], last=4)
+    b1 = fake_frames(9, [1, 0], last=1, worker=1)  # out of order inside a batch
+    asm = EpisodeAssembler()
+    finished = asm.add(torch.cat([a1, drain, b1]))
+    assert [r.episode for r in finished] == [9] and finished[0].samples["meta", "step"].tolist() == [0, 1]
+    assert asm.in_flight == [5]
+    finished = asm.add(torch.cat([drain, a2]))
+    assert [r.episode for r in finished] == [5] and asm.in_flight == []
+    ep = finished[0].samples
+    assert ep["meta", "step"].tolist() == [0, 1, 2, 3, 4]
+    assert ep["ego_future"][:, 0, 3].tolist() == [1.0, 2.0, 3.0, 4.0, 5.0]  # from the final observation
+    assert ep["ego_future_mask"].sum(-1).tolist() == [5, 4, 3, 2, 1]
+
+
+def test_assembler_drops_an_episode_whose_frames_were_lost():
+    asm = EpisodeAssembler()
+    assert asm.add(fake_frames(5, [0, 1, 2], last=9)) == []
+    # the batch with steps 3..9 (and the done frame) never arrives; the worker is on episode 7 now
+    (lost,) = asm.add(fake_frames(7, [0, 1], last=5))
+    assert lost.episode == 5 and lost.samples is None and "frames lost" in lost.error
+    assert asm.in_flight == [7]
+    asm.add(fake_frames(-1, [0, 0], last=0, worker=3))
+    asm.add(fake_frames(-1, [0, 0], last=0, worker=3))
+    assert asm.idle_batches[3] == 2 and asm.idle_batches[0] == 0
+
+
+@pytest.mark.slow
+def test_ray_backend_collects_on_a_local_ray_instance():
+    pytest.importorskip("ray")
+    specs = suite("train_mix", n_episodes=2, seed=0)
+    cfg = CollectConfig(workers=2, backend="ray", progress=False, max_episode_s=1.0)
+    try:
+        episodes, stats = collect_episodes(specs, cfg=cfg)
+    finally:
+        import ray
+
+        ray.shutdown()
+    assert stats.episodes == 2 and stats.dropped == 0
+    for i, ep in enumerate(episodes):
+        check_episode(ep, i)

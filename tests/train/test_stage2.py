@@ -1,0 +1,104 @@
+"""Stage II: the loss goes down, the sampler shapes the draws, weights and PER priorities apply."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from caps_rl.clustering import make_sampler
+from caps_rl.data.buffer import add_samples, make_buffer, reassign_clusters
+from caps_rl.data.synthetic import synthetic_scenes, tiny_planner_config
+from caps_rl.models.planner import Planner
+from caps_rl.train.losses import PLANNER_KEYS
+from caps_rl.train.stage2 import (
+    Stage2RunConfig,
+    load_planner,
+    planner_entries,
+    run_stage2,
+    save_checkpoint,
+)
+
+
+@pytest.fixture(autouse=True)
+def one_thread():
+    """One torch thread: the tiny models gain nothing from more, a shared CPU loses a lot."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+def filled(tmp_path, name: str, n: int = 200, **kw):
+    strategy = make_sampler(name, 256, num_clusters=2, **kw)
+    rb = make_buffer(256, sampler=strategy.sampler, scratch_dir=tmp_path / name)
+    td = synthetic_scenes(n, seed=0)
+    add_samples(rb, td)
+    if strategy.labels is not None:  # cluster 1 = critical frames (hard braking)
+        reassign_clusters(rb, lambda items: items["meta", "critical"].to(torch.int16))
+    return strategy, rb, td
+
+
+def test_stage2_reduces_the_imitation_loss(tmp_path):
+    torch.manual_seed(0)
+    strategy, rb, _ = filled(tmp_path, "uniform")
+    planner = Planner(tiny_planner_config())
+    probe = synthetic_scenes(64, seed=1).select(*PLANNER_KEYS)
+    with torch.no_grad():
+        before = float(planner(probe)["loss"])
+    opt = torch.optim.AdamW(planner.parameters(), lr=3e-3)
+    stats = run_stage2(planner, opt, rb, Stage2RunConfig(steps=40, batch_size=32, progress=False), strategy=strategy)
+    with torch.no_grad():
+        after = float(planner(probe)["loss"])
+    assert after < 0.8 * before, (before, after)
+    for key in ("loss", "loss_first", "loss_last", "samples_per_s", "sample_s", "train_s",
+                "draw/rare_share", "draw/critical_share", "draw/family_share/cruise"):
+        assert key in stats, key
+    assert stats["draw/draws"] == 40 * 32
+
+
+def test_caps_draws_critical_frames_more_often_than_uniform(tmp_path):
+    shares = {}
+    for name in ("uniform", "caps"):
+        strategy, rb, td = filled(tmp_path, name)
+        planner = Planner(tiny_planner_config())
+        stats = run_stage2(planner, None, rb, dict(steps=10, batch_size=50, progress=False), strategy=strategy)
+        shares[name] = stats["draw/critical_share"]
+    base = float(td["meta", "critical"].float().mean())
+    assert abs(shares["uniform"] - base) < 0.1
+    assert 0.35 < shares["caps"] < 0.65  # two clusters, balanced: half the draws are critical
+
+
+def test_importance_weights_are_applied_when_the_sampler_gives_them(tmp_path):
+    strategy, rb, _ = filled(tmp_path, "caps", beta=1.0)
+    planner = Planner(tiny_planner_config())
+    weighted = run_stage2(planner, None, rb, dict(steps=3, batch_size=32, progress=False), strategy=strategy)
+    assert weighted["draw/mean_weight"] < 0.99
+    plain = run_stage2(planner, None, rb, dict(steps=3, batch_size=32, progress=False, use_weights=False),
+                       strategy=strategy)
+    assert plain["draw/mean_weight"] == 1.0
+
+
+def test_per_priorities_are_updated_every_step(tmp_path):
+    strategy, rb, _ = filled(tmp_path, "per")
+    tree = rb.sampler._sum_tree
+    initial = torch.tensor([tree[i] for i in range(200)])
+    assert torch.allclose(initial, initial[0])
+    planner = Planner(tiny_planner_config())
+    run_stage2(planner, None, rb, dict(steps=2, batch_size=16, progress=False), strategy=strategy)
+    now = torch.tensor([tree[i] for i in range(200)])
+    assert int((now != initial).sum()) >= 16
+    # without a strategy a PrioritizedSampler still gets the loss as priority
+    run_stage2(planner, None, rb, dict(steps=1, batch_size=16, progress=False))
+
+
+def test_planner_checkpoint_round_trip(tmp_path):
+    planner = Planner(tiny_planner_config()).eval()
+    path = save_checkpoint(tmp_path / "ckpt" / "planner.pt", {**planner_entries(planner), "extra": 1})
+    loaded = load_planner(path)
+    td = synthetic_scenes(4).select(*PLANNER_KEYS)
+    assert torch.allclose(loaded.plan(td), planner.plan(td))
+    torch.save({"something": 1}, tmp_path / "other.pt")
+    with pytest.raises(ValueError, match="not a caps-rl planner checkpoint"):
+        load_planner(tmp_path / "other.pt")
+    with pytest.raises(ValueError, match="no such file"):
+        load_planner(tmp_path / "missing.pt")
