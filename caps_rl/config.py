@@ -1,0 +1,405 @@
+"""Typed config schema of the continual DAgger run (``scripts/continual_train.py``).
+
+Dataclasses registered in Hydra's ConfigStore: the yaml in ``configs/continual_train.yaml`` is
+merged onto them, so an unknown key or a value of the wrong type fails at compose time with
+OmegaConf's message naming the full key. What a type cannot say (ranges, names, consistency
+between keys, a missing checkpoint on ``resume=true``) is checked by ``validate``, which raises
+``ConfigError`` (a ValueError) naming the key, before the run writes anything.
+
+The model sizes reuse the models' own dataclasses (``EncoderConfig``, ``DecoderConfig``,
+``VQConfig``) so there is one list of model keys; their ``__post_init__`` range checks run when
+``to_object`` builds them and are re-raised under the ``model.`` key.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import re
+from dataclasses import dataclass, field
+from typing import Any
+
+from caps_rl.models.decoder import DecoderConfig
+from caps_rl.models.encoder import EncoderConfig
+from caps_rl.models.vq import VQConfig
+
+SCHEMA_NAME = "continual_train_schema"
+
+BACKENDS = ("process", "ray")
+BETA_SCHEDULES = ("constant", "linear", "exponential")
+SAMPLERS = ("caps", "caps_no_agents", "caps_no_agents_map", "uniform", "endpoint", "anchor", "per")
+WEIGHTINGS = ("inverse", "effective_number")
+UNLABELLED_MODES = ("cluster", "max")
+LOGGER_MODES = ("offline", "online", "disabled")
+EVAL_SUITES = ("quick", "bench220")
+# W&B's own spellings of WANDB_MODE -> ours
+_WANDB_MODE_ALIASES = {"offline": "offline", "dryrun": "offline", "online": "online",
+                       "run": "online", "disabled": "disabled"}
+CHECKPOINT_MARKER = "COMPLETE"  # file in a checkpoint dir written last: the round is complete
+
+
+class ConfigError(ValueError):
+    """A bad config value; the message starts with the dotted key."""
+
+    def __init__(self, key: str, message: str) -> None:
+        super().__init__(f"{key}: {message}")
+        self.key = key
+
+
+# ----------------------------------------------------------------------------- groups
+
+
+@dataclass
+class BetaConfig:
+    """DAgger mixing: the expert drives an episode with probability beta_r in round r (beta_0 = 1).
+
+    constant: beta_r = value; linear: beta_r = max(min, 1 - r / decay_rounds);
+    exponential: beta_r = max(min, decay ** r).
+    """
+
+    schedule: str = "exponential"  # constant | linear | exponential
+    value: float = 0.5  # constant
+    decay: float = 0.5  # exponential: factor per round
+    decay_rounds: int = 4  # linear: rounds until beta reaches min
+    min: float = 0.0  # floor of linear / exponential
+
+
+@dataclass
+class CollectConfig:
+    """Closed-loop DAgger collection on ``train_mix``."""
+
+    workers: int = 2  # collector worker processes (or Ray actors); 0 = in the trainer's process
+    backend: str = "process"  # process | ray
+    ray_address: str | None = None  # null: start a local Ray instance; e.g. "auto", "ray://host:10001"
+    episodes_per_round: int = 6
+    max_worker_restarts: int = 4  # per round: collectors rebuilt after a worker process died, at most
+    max_episode_s: float | None = None  # cap on the scenarios' time limits [s] (smoke runs); null: theirs
+    beta: BetaConfig = field(default_factory=BetaConfig)
+
+
+@dataclass
+class BufferConfig:
+    """The on-disk TorchRL buffer (LazyMemmapStorage in ``run_dir/buffer``)."""
+
+    capacity: int = 100_000  # [samples] oldest are overwritten beyond this
+
+
+@dataclass
+class SamplerConfig:
+    """How stage II draws samples (``caps_rl.clustering.make_sampler``)."""
+
+    name: str = "caps"  # caps | caps_no_agents | caps_no_agents_map | uniform | endpoint | anchor | per
+    num_clusters: int = 64  # K of the VQ codebook / k-means
+    alpha: float = 1.0  # priority n_c ** -alpha (1 balanced, 0 uniform)
+    beta: float = 0.0  # importance-weight exponent (0: no weights)
+    weighting: str = "inverse"  # inverse | effective_number
+    effective_number_beta: float = 0.999  # b of (1 - b) / (1 - b ** n_c)
+    # priority of unlabelled samples (cluster_id -1): "cluster" (pooled as one more cluster), "max"
+    # (the rarest live cluster's), or a number >= 0 (absolute per-item priority)
+    unlabelled_priority: float | str = "cluster"
+    per_alpha: float = 0.6  # sampler=per: TorchRL PrioritizedSampler alpha
+    per_beta: float = 0.4  # sampler=per: importance exponent
+    per_eps: float = 1e-6  # sampler=per: added to the loss priority
+
+
+@dataclass
+class ModelConfig:
+    """Sizes shared by the stage I model and the stage II planner (``caps_rl.models``).
+
+    ``encoder.use_future`` is set by the trainer (True for stage I, False for the planner); the
+    sampler's ablations switch off agents / map in the stage I encoder only.
+    """
+
+    encoder: EncoderConfig = field(default_factory=EncoderConfig)
+    decoder: DecoderConfig = field(default_factory=DecoderConfig)
+    vq: VQConfig = field(default_factory=VQConfig)
+    vq_weight: float = 1.0
+
+
+@dataclass
+class Stage1Params:
+    """Stage I every ``every`` rounds (always in round 0): warm-started re-fit, then re-cluster."""
+
+    every: int = 1  # [rounds]
+    steps: int = 100
+    batch_size: int = 64
+    lr: float = 1e-3
+    weight_decay: float = 0.0
+    grad_clip: float = 1.0
+    relabel_batch_size: int = 256  # scenes per forward pass when re-clustering the buffer
+
+
+@dataclass
+class Stage2Params:
+    """Stage II planner steps per round with the configured sampler."""
+
+    steps: int = 100
+    batch_size: int = 64
+    lr: float = 1e-3
+    weight_decay: float = 0.0
+    grad_clip: float = 1.0
+
+
+@dataclass
+class EvalConfig:
+    """Closed-loop evaluation of the learned planner."""
+
+    every: int = 1  # [rounds] 0 = never during training
+    suite: str = "quick"
+    limit: int | None = None  # first n scenarios of the suite (null: all 44 of quick)
+    final: bool = False  # bench220 once after the last round
+    final_limit: int | None = None  # first n bench220 scenarios round-robin over families (null: all 220)
+    workers: int = 2
+    videos: int = 2  # failed episodes recorded as videos per evaluation (0: none)
+
+
+@dataclass
+class LoggerConfig:
+    """W&B: never needs an account (offline by default, ``wandb sync`` later)."""
+
+    mode: str | None = None  # offline | online | disabled; null: $WANDB_MODE, else offline
+    project: str = "caps-rl"
+    entity: str | None = None
+    name: str | None = None  # run name (default: the run dir's name)
+    dir: str | None = None  # where wandb/ goes (default: run_dir)
+    cluster_examples: int = 3  # bird's-eye images per cluster in the cluster table
+    table_clusters: int = 16  # clusters (largest first) in the table
+    artifacts: bool = True  # checkpoints as W&B artifacts
+
+
+@dataclass
+class TrainConfig:
+    """The whole continual run: ``rounds`` x (collect -> stage I -> stage II -> eval -> checkpoint)."""
+
+    rounds: int = 3
+    run_dir: str = "runs/continual"
+    resume: bool | None = None  # null: resume when run_dir has a checkpoint; true: it must; false: it must not
+    seed: int = 0
+    device: str = "cpu"
+    threads: int = 1  # torch intra-op threads of the trainer process (0: torch's default); 1 is fastest
+    # on a shared 2-core machine (OpenMP threads spin-wait when the cores are oversubscribed)
+    progress: bool = True  # tqdm bars per phase
+    keep_checkpoints: int = 2  # complete round checkpoints kept on disk
+    collect: CollectConfig = field(default_factory=CollectConfig)
+    buffer: BufferConfig = field(default_factory=BufferConfig)
+    sampler: SamplerConfig = field(default_factory=SamplerConfig)
+    model: ModelConfig = field(default_factory=ModelConfig)
+    stage1: Stage1Params = field(default_factory=Stage1Params)
+    stage2: Stage2Params = field(default_factory=Stage2Params)
+    eval: EvalConfig = field(default_factory=EvalConfig)
+    logger: LoggerConfig = field(default_factory=LoggerConfig)
+
+
+def register() -> None:
+    """Put the schema in Hydra's ConfigStore (idempotent)."""
+    from hydra.core.config_store import ConfigStore
+
+    ConfigStore.instance().store(name=SCHEMA_NAME, node=TrainConfig)
+
+
+# ----------------------------------------------------------------------------- building + checks
+
+
+def to_config(cfg: Any) -> TrainConfig:
+    """A ``TrainConfig`` (dataclasses all the way down) from a DictConfig, a dict or itself.
+
+    Unknown keys / wrong types -> ConfigError naming the full key; the models' own range checks
+    (``__post_init__``) are re-raised under ``model.``.
+    """
+    if isinstance(cfg, TrainConfig):
+        obj = cfg
+    else:
+        from omegaconf import OmegaConf
+        from omegaconf.errors import OmegaConfBaseException
+
+        try:
+            if not OmegaConf.is_config(cfg):
+                cfg = OmegaConf.merge(OmegaConf.structured(TrainConfig), cfg or {})
+            elif OmegaConf.get_type(cfg) is not TrainConfig:
+                cfg = OmegaConf.merge(OmegaConf.structured(TrainConfig), cfg)
+            obj = OmegaConf.to_object(cfg)
+        except OmegaConfBaseException as exc:
+            key = getattr(exc, "full_key", None) or "config"
+            msg = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+            raise ConfigError(key, msg) from None
+        except ValueError as exc:  # a model dataclass' __post_init__
+            msg = str(exc)
+            m = re.match(r"(EncoderConfig|DecoderConfig|VQConfig)\.(\w+)", msg)
+            if m is not None:
+                part = {"EncoderConfig": "encoder", "DecoderConfig": "decoder", "VQConfig": "vq"}[m[1]]
+                raise ConfigError(f"model.{part}.{m[2]}", msg) from None
+            raise ConfigError("model", msg) from None
+    validate(obj)
+    return obj
+
+
+def _number(key: str, value, lo: float | None = None, hi: float | None = None, *,
+            lo_open: bool = False, hi_open: bool = False, integer: bool = False) -> None:
+    kind = "an integer" if integer else "a number"
+    ok_type = isinstance(value, int) if integer else isinstance(value, (int, float))
+    if isinstance(value, bool) or not ok_type:
+        raise ConfigError(key, f"must be {kind}, got {value!r}")
+    if not integer and not math.isfinite(value):
+        raise ConfigError(key, f"must be finite, got {value!r}")
+    if lo is not None and (value <= lo if lo_open else value < lo):
+        raise ConfigError(key, f"must be {'>' if lo_open else '>='} {lo}, got {value!r}")
+    if hi is not None and (value >= hi if hi_open else value > hi):
+        raise ConfigError(key, f"must be {'<' if hi_open else '<='} {hi}, got {value!r}")
+
+
+def _choice(key: str, value, valid: tuple[str, ...]) -> None:
+    if value not in valid:
+        raise ConfigError(key, f"unknown value {value!r}; valid: {', '.join(valid)}")
+
+
+def logger_mode(cfg: LoggerConfig) -> str:
+    """The effective W&B mode: ``logger.mode`` if set, else ``$WANDB_MODE``, else offline."""
+    if cfg.mode is not None:
+        return cfg.mode
+    env = os.environ.get("WANDB_MODE", "").strip().lower()
+    if not env:
+        return "offline"
+    if env not in _WANDB_MODE_ALIASES:
+        raise ConfigError("logger.mode", f"WANDB_MODE={env!r} is not one of {', '.join(_WANDB_MODE_ALIASES)}")
+    return _WANDB_MODE_ALIASES[env]
+
+
+def validate(cfg: TrainConfig) -> None:
+    """Ranges, names and cross-key consistency; ConfigError naming the first bad key."""
+    _number("rounds", cfg.rounds, 1, integer=True)
+    if not isinstance(cfg.run_dir, str) or not cfg.run_dir.strip():
+        raise ConfigError("run_dir", f"must be a non-empty path, got {cfg.run_dir!r}")
+    if os.path.exists(cfg.run_dir) and not os.path.isdir(cfg.run_dir):
+        raise ConfigError("run_dir", f"{cfg.run_dir!r} exists and is not a directory")
+    _number("seed", cfg.seed, 0, integer=True)
+    if not (cfg.device == "cpu" or cfg.device.startswith(("cuda", "mps"))):
+        raise ConfigError("device", f"unknown device {cfg.device!r}; valid: cpu, cuda[:n], mps")
+    _number("keep_checkpoints", cfg.keep_checkpoints, 1, integer=True)
+    _number("threads", cfg.threads, 0, integer=True)
+
+    c = cfg.collect
+    _number("collect.workers", c.workers, 0, integer=True)
+    _choice("collect.backend", c.backend, BACKENDS)
+    if c.backend == "ray" and c.workers < 1:
+        raise ConfigError("collect.workers", "collect.backend=ray needs collect.workers >= 1")
+    if c.ray_address is not None and c.backend != "ray":
+        raise ConfigError("collect.ray_address", f"only applies to collect.backend=ray, not {c.backend!r}")
+    _number("collect.episodes_per_round", c.episodes_per_round, 1, integer=True)
+    _number("collect.max_worker_restarts", c.max_worker_restarts, 0, integer=True)
+    if c.max_episode_s is not None:
+        _number("collect.max_episode_s", c.max_episode_s, 0.0, lo_open=True)
+    b = c.beta
+    _choice("collect.beta.schedule", b.schedule, BETA_SCHEDULES)
+    _number("collect.beta.value", b.value, 0.0, 1.0)
+    _number("collect.beta.decay", b.decay, 0.0, 1.0)
+    _number("collect.beta.decay_rounds", b.decay_rounds, 1, integer=True)
+    _number("collect.beta.min", b.min, 0.0, 1.0)
+
+    _number("buffer.capacity", cfg.buffer.capacity, 1, integer=True)
+
+    s = cfg.sampler
+    _choice("sampler.name", s.name, SAMPLERS)
+    _number("sampler.num_clusters", s.num_clusters, 2, integer=True)
+    _number("sampler.alpha", s.alpha, 0.0)
+    _number("sampler.beta", s.beta, 0.0, 1.0)
+    _choice("sampler.weighting", s.weighting, WEIGHTINGS)
+    _number("sampler.effective_number_beta", s.effective_number_beta, 0.0, 1.0, lo_open=True, hi_open=True)
+    if isinstance(s.unlabelled_priority, str):
+        _choice("sampler.unlabelled_priority", s.unlabelled_priority, UNLABELLED_MODES)
+    else:
+        _number("sampler.unlabelled_priority", s.unlabelled_priority, 0.0)
+    _number("sampler.per_alpha", s.per_alpha, 0.0)
+    _number("sampler.per_beta", s.per_beta, 0.0, 1.0)
+    _number("sampler.per_eps", s.per_eps, 0.0, lo_open=True)
+    if s.name.startswith("caps") and cfg.model.vq.n_codes != s.num_clusters:
+        raise ConfigError(
+            "model.vq.n_codes",
+            f"{cfg.model.vq.n_codes} must equal sampler.num_clusters={s.num_clusters} for sampler={s.name}",
+        )
+
+    _number("model.vq_weight", cfg.model.vq_weight, 0.0)
+
+    for name, st in (("stage1", cfg.stage1), ("stage2", cfg.stage2)):
+        _number(f"{name}.steps", st.steps, 0, integer=True)
+        _number(f"{name}.batch_size", st.batch_size, 1, integer=True)
+        _number(f"{name}.lr", st.lr, 0.0, lo_open=True)
+        _number(f"{name}.weight_decay", st.weight_decay, 0.0)
+        _number(f"{name}.grad_clip", st.grad_clip, 0.0)
+    _number("stage1.every", cfg.stage1.every, 1, integer=True)
+    _number("stage1.relabel_batch_size", cfg.stage1.relabel_batch_size, 1, integer=True)
+
+    e = cfg.eval
+    _number("eval.every", e.every, 0, integer=True)
+    _choice("eval.suite", e.suite, EVAL_SUITES)
+    if e.limit is not None:
+        _number("eval.limit", e.limit, 1, integer=True)
+    if e.final_limit is not None:
+        _number("eval.final_limit", e.final_limit, 1, integer=True)
+    _number("eval.workers", e.workers, 0, integer=True)
+    _number("eval.videos", e.videos, 0, integer=True)
+
+    lg = cfg.logger
+    if lg.mode is not None:
+        _choice("logger.mode", lg.mode, LOGGER_MODES)
+    logger_mode(lg)
+    if not isinstance(lg.project, str) or not lg.project:
+        raise ConfigError("logger.project", f"must be a non-empty name, got {lg.project!r}")
+    _number("logger.cluster_examples", lg.cluster_examples, 0, integer=True)
+    _number("logger.table_clusters", lg.table_clusters, 0, integer=True)
+
+    check_resume(cfg)
+
+
+def latest_checkpoint(run_dir: str) -> str | None:
+    """The newest complete round checkpoint in ``run_dir/checkpoints`` (marker file present)."""
+    root = os.path.join(run_dir, "checkpoints")
+    if not os.path.isdir(root):
+        return None
+    done = [d for d in os.listdir(root)
+            if d.startswith("round_") and os.path.isfile(os.path.join(root, d, CHECKPOINT_MARKER))]
+    if not done:
+        return None
+    return os.path.join(root, max(done, key=lambda d: int(d.split("_", 1)[1])))
+
+
+def check_resume(cfg: TrainConfig) -> str | None:
+    """The checkpoint to resume from (None: a fresh run); ConfigError for an impossible request."""
+    ckpt = latest_checkpoint(cfg.run_dir)
+    if cfg.resume is True and ckpt is None:
+        raise ConfigError(
+            "resume", f"resume=true but run_dir={cfg.run_dir!r} holds no complete checkpoint "
+            "(checkpoints/round_*/" + CHECKPOINT_MARKER + ")",
+        )
+    if cfg.resume is False and ckpt is not None:
+        raise ConfigError(
+            "resume", f"resume=false but run_dir={cfg.run_dir!r} already holds a run ({ckpt}); "
+            "use a new run_dir or resume=true",
+        )
+    return ckpt
+
+
+def beta_at(cfg: BetaConfig, round_idx: int) -> float:
+    """DAgger beta of round ``round_idx`` (1.0 in round 0: the expert drives first)."""
+    if round_idx <= 0:
+        return 1.0
+    if cfg.schedule == "constant":
+        return float(cfg.value)
+    if cfg.schedule == "linear":
+        return float(max(cfg.min, 1.0 - round_idx / cfg.decay_rounds))
+    if cfg.schedule == "exponential":
+        return float(max(cfg.min, cfg.decay ** round_idx))
+    raise ConfigError("collect.beta.schedule", f"unknown value {cfg.schedule!r}; valid: {', '.join(BETA_SCHEDULES)}")
+
+
+def as_dict(cfg: TrainConfig) -> dict:
+    """Plain nested dict (for W&B and the checkpoint)."""
+    from dataclasses import asdict
+
+    return asdict(cfg)
+
+
+__all__ = [
+    "BetaConfig", "BufferConfig", "CollectConfig", "ConfigError", "EvalConfig", "LoggerConfig",
+    "ModelConfig", "SamplerConfig", "Stage1Params", "Stage2Params", "TrainConfig", "as_dict",
+    "beta_at", "check_resume", "latest_checkpoint", "logger_mode", "register", "to_config", "validate",
+]

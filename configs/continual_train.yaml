@@ -1,0 +1,99 @@
+# scripts/continual_train.py: the continual DAgger run (collect -> stage I -> stage II -> eval -> checkpoint).
+# Schema (types, ranges, unknown keys = error): caps_rl/config.py::TrainConfig.
+#   python scripts/continual_train.py                                  # the default: <= 10 min on 2 cores
+#   python scripts/continual_train.py rounds=10 run_dir=runs/r10 collect.workers=4 eval.limit=null
+#   python scripts/continual_train.py sampler.name=uniform logger.mode=disabled
+#   python scripts/continual_train.py collect.backend=ray collect.ray_address=auto
+# Re-running with the same run_dir resumes after its last complete round (resume=true insists on it).
+# The default is sized by measurement on the 2-core dev machine: a small model, few episodes per round,
+# the quick suite cut to one scenario per family.
+defaults:
+  - continual_train_schema
+  - _self_
+  - override hydra/job_logging: none
+  - override hydra/hydra_logging: none
+
+rounds: 3
+run_dir: runs/continual
+resume: null          # null: resume if run_dir has a checkpoint; true: must; false: must not
+seed: 0
+device: cpu
+threads: 1            # torch threads of the trainer (0: torch default); 1 is fastest on shared cores
+progress: true
+keep_checkpoints: 2
+
+collect:
+  workers: 2
+  backend: process    # process | ray
+  ray_address: null   # ray only; null starts a local Ray instance
+  episodes_per_round: 6
+  max_worker_restarts: 4
+  max_episode_s: null  # cap on scenario time limits [s] (smoke runs); null: the scenarios' own (15-20 s)
+  beta:
+    schedule: exponential   # constant | linear | exponential (beta = 1 in round 0 always)
+    value: 0.5
+    decay: 0.5
+    decay_rounds: 4
+    min: 0.0
+
+buffer:
+  capacity: 100000
+
+sampler:
+  name: caps          # caps | caps_no_agents | caps_no_agents_map | uniform | endpoint | anchor | per
+  num_clusters: 64
+  alpha: 1.0
+  beta: 0.0
+  weighting: inverse
+  effective_number_beta: 0.999
+  unlabelled_priority: cluster
+
+model:
+  encoder:
+    d_model: 32
+    n_heads: 4
+    n_layers: 2
+    subgraph_layers: 2
+    dim_feedforward: 64
+  decoder:
+    hidden: 32
+    target_hidden: 32
+    n_top_targets: 6
+    map_point_stride: 4
+  vq:
+    n_codes: ${sampler.num_clusters}
+    init_batches: 4     # k-means init on 4 batches (>= num_clusters samples)
+    dead_after: 5       # short rounds: restart unused codes quickly (else the codebook collapses)
+  vq_weight: 1.0
+
+stage1:
+  every: 1
+  steps: 30
+  batch_size: 32
+  lr: 0.001
+  relabel_batch_size: 256
+
+stage2:
+  steps: 40
+  batch_size: 32
+  lr: 0.001
+
+eval:
+  every: 1
+  suite: quick
+  limit: 11           # one scenario of every family; null = all 44
+  final: false        # bench220 once at the end
+  final_limit: null   # cut bench220 to n scenarios (round-robin over families); null = all 220
+  workers: 2
+  videos: 1
+
+logger:
+  mode: null          # offline | online | disabled; null: $WANDB_MODE, else offline
+  project: caps-rl
+  dir: null           # default: run_dir
+
+# a run writes only into run_dir: no outputs/ folder, no working-dir change
+hydra:
+  run:
+    dir: .
+  output_subdir: null

@@ -1,0 +1,40 @@
+"""The continual DAgger run of caps-rl (thin: parse, build, run).
+
+    python scripts/continual_train.py                        # default config, <= 10 min on 2 cores
+    python scripts/continual_train.py rounds=10 sampler.name=uniform collect.backend=ray
+
+Config: configs/continual_train.yaml on the schema caps_rl/config.py::TrainConfig. An unknown key or a
+wrong type exits (Hydra, status 1) naming the key; an out-of-range value or an impossible resume exits
+with status 2 naming the key; both before anything is written.
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import hydra
+from omegaconf import DictConfig
+
+from caps_rl.config import ConfigError, register
+
+CONFIG_DIR = str(Path(__file__).resolve().parents[1] / "configs")
+EXIT_BAD_INPUT = 2
+
+register()
+
+
+@hydra.main(version_base=None, config_path=CONFIG_DIR, config_name="continual_train")
+def main(cfg: DictConfig) -> None:
+    from caps_rl.train.trainer import ContinualTrainer
+
+    try:
+        trainer = ContinualTrainer(cfg)
+    except ConfigError as exc:
+        print(f"continual_train.py: config error: {exc}", file=sys.stderr)
+        sys.exit(EXIT_BAD_INPUT)
+    trainer.run()
+
+
+if __name__ == "__main__":
+    main()

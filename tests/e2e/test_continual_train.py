@@ -1,0 +1,260 @@
+"""scripts/continual_train.py end to end on a tiny budget: real rollouts, stages, W&B offline, SIGKILL.
+
+Every run here is a few episodes and a handful of optimiser steps (the machine has 2 shared cores).
+"""
+
+from __future__ import annotations
+
+import functools
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import torch
+from tensordict import TensorDict
+
+from caps_rl.train.trainer import EPISODE_STRIDE, ContinualTrainer, round_specs
+
+ROOT = Path(__file__).resolve().parents[2]
+SCRIPT = ROOT / "scripts" / "continual_train.py"
+WANDB = str(Path(sys.executable).with_name("wandb"))
+TINY = [
+    "progress=false",
+    "collect.episodes_per_round=2",
+    "collect.max_episode_s=6",
+    "buffer.capacity=2000",
+    "sampler.num_clusters=8",
+    "model.encoder.d_model=16",
+    "model.encoder.n_heads=2",
+    "model.encoder.n_layers=1",
+    "model.encoder.subgraph_layers=1",
+    "model.encoder.dim_feedforward=32",
+    "model.decoder.hidden=16",
+    "model.decoder.target_hidden=16",
+    "model.decoder.n_top_targets=4",
+    "model.vq.restart_buffer=512",
+    "model.vq.n_codes=8",
+    "stage1.steps=2",
+    "stage1.batch_size=8",
+    "stage2.steps=2",
+    "stage2.batch_size=8",
+    "logger.cluster_examples=1",
+    "logger.table_clusters=4",
+]
+pytestmark = pytest.mark.slow
+
+
+def _env() -> dict:
+    env = dict(os.environ, PYTHONUNBUFFERED="1", WANDB_SILENT="true")
+    env.pop("WANDB_MODE", None)  # the default must be offline without it
+    # a wandb service started by this pytest process (tests/test_logging.py) would be shared with the
+    # children through WANDB_SERVICE; a SIGKILLed child then leaves its run "in use" in that service
+    env.pop("WANDB_SERVICE", None)
+    return env
+
+
+def run_script(run_dir, *args, timeout=600) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [sys.executable, str(SCRIPT), f"run_dir={run_dir}", *TINY, *args],
+        capture_output=True, text=True, timeout=timeout, env=_env(), cwd=run_dir.parent,
+    )
+
+
+def read_run(path) -> dict:
+    out = subprocess.run([WANDB, "leet", "inspect", "--summary", "--json", str(path)],
+                         capture_output=True, text=True, timeout=120, check=True)
+    return json.loads(out.stdout)
+
+
+def offline_runs(run_dir: Path) -> list[Path]:
+    return sorted((run_dir / "wandb").glob("offline-run-*"))
+
+
+def buffer_pairs(folder: Path) -> set[tuple[int, int]]:
+    """(episode, step) of every sample saved in a memmap TensorDict folder (a data log or the live buffer)."""
+    td = TensorDict.load_memmap(folder)
+    return set(zip(td.get(("meta", "episode")).tolist(), td.get(("meta", "step")).tolist(), strict=True))
+
+
+def final_pairs(run_dir: Path) -> list[tuple[int, int]]:
+    """(episode, step) of the samples in the last checkpoint's buffer, rebuilt as a resume would."""
+    from caps_rl.train.trainer import STATE_FILE
+
+    ck = sorted((run_dir / "checkpoints").glob("round_*"))[-1]
+    st = torch.load(ck / STATE_FILE, weights_only=False)
+    pairs: dict[int, tuple[int, int]] = {}
+    for r in sorted(st["data_rounds"]):
+        folder = run_dir / "data" / f"round_{r:04d}"
+        slots = torch.load(folder / "slots.pt")
+        td = TensorDict.load_memmap(folder / "samples")
+        for s, e, k in zip(slots.tolist(), td.get(("meta", "episode")).tolist(), td.get(("meta", "step")).tolist(),
+                           strict=True):
+            pairs[s] = (e, k)
+    assert len(pairs) == st["buffer_len"]
+    return [pairs[s] for s in sorted(pairs)]
+
+
+def test_tiny_run_prints_summary_and_logs_wandb_offline(tmp_path):
+    run_dir = tmp_path / "run"
+    res = run_script(run_dir, "rounds=2", "collect.workers=1", "eval.limit=1", "eval.workers=0", "eval.videos=1",
+                     "eval.final=true", "eval.final_limit=1")
+    assert res.returncode == 0, res.stderr[-3000:]
+    out = res.stdout
+    assert "caps-rl continual run" in out and "clusters used" in out and "W&B run (offline)" in out
+    summary = json.loads((run_dir / "summary.json").read_text())
+    assert summary["rounds"] == 2 and summary["samples_written"] > 0
+    assert [h["round"] for h in summary["history"]] == [0, 1]
+    assert all(h.get("eval_ds") is not None for h in summary["history"])
+    assert summary["wandb_mode"] == "offline" and summary["wandb_run_path"] in out
+    assert summary["final_eval"]["n"] == 1 and "bench220: DS" in out
+
+    runs = offline_runs(run_dir)
+    assert len(runs) == 1
+    run = read_run(runs[0])
+    assert run["state"] == "finished" and run["run_id"] == summary["wandb_run_id"]
+    assert run["config"]["rounds"] == 2 and run["config"]["sampler"]["name"] == "caps"
+    s = run["summary"]
+    assert s["round"] == 1
+    expected = [
+        "collect/episodes", "collect/samples", "collect/samples_per_s", "collect/steps_per_s", "collect/beta",
+        "collect/expert_share", "collect/collisions", "collect/offroad", "collect/dropped", "collect/refused",
+        "stage1/loss", "stage1/perplexity", "stage1/live_codes", "stage1/restarts",
+        "stage2/loss", "stage2/samples_per_s", "stage2/draw/rare_share",
+        "sampler/cluster_histogram", "sampler/cluster_probability_table", "sampler/clusters",
+        "sampler/effective_sample_size", "sampler/live_clusters",
+        "eval/ds", "eval/sr", "eval/rc", "eval/families", "eval/final/ds", "eval/final/families",
+    ]
+    missing = [k for k in expected if k not in s]
+    assert not missing, missing
+    assert any(k.startswith("eval/ds/") for k in s)  # per family
+    assert (run_dir / "models" / "round_0001" / "planner.pt").is_file()
+
+
+def test_sigkill_mid_round_then_resume(tmp_path):
+    """kill -9 in round 1 (after its samples are in the live buffer); the rerun ends with the same rounds,
+    round 0's (episode, step) set intact and round 1 collected exactly once (same episode ids)."""
+    run_dir = tmp_path / "run"
+    args = [sys.executable, str(SCRIPT), f"run_dir={run_dir}", *TINY, "rounds=2", "collect.workers=1",
+            "eval.every=0"]
+    proc = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=_env(),
+                            cwd=tmp_path, start_new_session=True)
+    seen = []
+    try:
+        deadline = time.monotonic() + 600
+        for line in proc.stdout:
+            seen.append(line)
+            if line.startswith("[round 1] stage2"):
+                os.killpg(proc.pid, signal.SIGKILL)  # the trainer, its collector workers, wandb-core
+                break
+            assert time.monotonic() < deadline, "".join(seen[-30:])
+        proc.wait(timeout=60)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+    assert proc.returncode == -signal.SIGKILL, "".join(seen[-30:])
+    assert (run_dir / "checkpoints" / "round_0000" / "COMPLETE").is_file()
+    assert not (run_dir / "checkpoints" / "round_0001").exists()
+    round0 = buffer_pairs(run_dir / "data" / "round_0000" / "samples")
+    live = buffer_pairs(run_dir / "buffer")  # what the killed process had collected in round 1
+    killed_round1 = {p for p in live if p[0] >= EPISODE_STRIDE}
+    assert round0 and killed_round1 and round0 <= live
+
+    res = run_script(run_dir, "rounds=2", "collect.workers=1", "eval.every=0")
+    assert res.returncode == 0, res.stderr[-3000:]
+    assert "resuming" in res.stdout
+    summary = json.loads((run_dir / "summary.json").read_text())
+    assert summary["rounds"] == 2 and summary["resumed_at"] == 1
+    assert [h["round"] for h in summary["history"]] == [0, 1]
+
+    pairs = final_pairs(run_dir)
+    assert len(pairs) == len(set(pairs)) == summary["buffer_size"] == summary["samples_written"]  # no duplicates
+    final = set(pairs)
+    assert round0 <= final  # nothing of the completed round lost
+    # round 1 redone once: the same episode ids as the killed try, each a contiguous 0..T-1 run of steps
+    # (a learner-driven episode may end a step earlier or later than in the killed try: closed-loop
+    # rollouts of a learned planner are not bit-reproducible across processes)
+    redo = {p for p in final if p[0] >= EPISODE_STRIDE}
+    assert {e for e, _ in redo} == {e for e, _ in killed_round1}
+    for ep in {e for e, _ in final}:
+        steps = sorted(k for e, k in final if e == ep)
+        assert steps == list(range(len(steps))), ep
+    assert {e for e, _ in final} <= {r * EPISODE_STRIDE + i for r in range(2) for i in range(2)}
+
+    # the W&B run resumed: two offline segments of one run id
+    runs = offline_runs(run_dir)
+    assert len(runs) == 2
+    assert read_run(runs[-1])["run_id"] == summary["wandb_run_id"] == runs[0].name.rsplit("-", 1)[1]
+
+
+# ----------------------------------------------------------------------------- failing workers
+
+
+class _FailingScenario:
+    """A Scenario whose step raises after a few steps (a simulator bug in one episode)."""
+
+    def __init__(self, spec, fail_after: int):
+        from caps_rl.sim.scenarios import Scenario
+
+        self._inner = Scenario(spec)
+        self._left = fail_after
+
+    def __getattr__(self, name):
+        return getattr(self._inner, name)
+
+    def step(self, accel, steer):
+        self._left -= 1
+        if self._left < 0:
+            raise RuntimeError("injected simulator failure")
+        return self._inner.step(accel, steer)
+
+
+def flaky_factory(spec, bad_seed: int, mode: str):
+    """Scenario factory of the collection workers: `bad_seed` raises (mode=raise) or kills the worker (exit)."""
+    from caps_rl.sim.scenarios import Scenario
+
+    if spec.seed != bad_seed:
+        return Scenario(spec)
+    if mode == "exit":
+        os._exit(3)  # the worker process dies
+    return _FailingScenario(spec, fail_after=6)
+
+
+def _tiny_trainer_cfg(run_dir: Path, **over) -> dict:
+    from omegaconf import OmegaConf
+
+    cfg = OmegaConf.from_dotlist([*TINY, f"run_dir={run_dir}", "rounds=1", "eval.every=0", "logger.mode=disabled",
+                                  "collect.episodes_per_round=3"])
+    return OmegaConf.merge(cfg, OmegaConf.create(over))
+
+
+@pytest.mark.parametrize("mode", ["raise", "exit"])
+def test_worker_failure_drops_and_counts_the_episode(tmp_path, mode):
+    bad = round_specs(0, 0, 3)[1]
+    cfg = _tiny_trainer_cfg(tmp_path / "run", collect={"workers": 1, "max_worker_restarts": 2})
+    lines: list[str] = []
+    tr = ContinualTrainer(cfg, env_kwargs={"scenario_factory": functools.partial(flaky_factory, bad_seed=bad.seed,
+                                                                                 mode=mode)},
+                          print_fn=lines.append)
+    summary = tr.run()
+    assert summary["rounds"] == 1
+    assert summary["dropped_episodes"] >= 1
+    assert summary["history"][0]["episodes"] == 3 - summary["dropped_episodes"] >= 1  # the run went on
+    episodes = set(tr.rb.storage.get(torch.arange(len(tr.rb))).get(("meta", "episode")).tolist())
+    assert 1 not in episodes  # the failed episode left nothing behind
+    assert 0 in episodes or 2 in episodes
+    assert any("dropped" in ln for ln in lines)
+
+
+def test_ray_backend_on_a_local_instance(tmp_path):
+    pytest.importorskip("ray")
+    run_dir = tmp_path / "run"
+    res = run_script(run_dir, "rounds=1", "collect.backend=ray", "collect.workers=1",
+                     "collect.episodes_per_round=1", "eval.every=0", "logger.mode=disabled")
+    assert res.returncode == 0, res.stderr[-3000:]
+    summary = json.loads((run_dir / "summary.json").read_text())
+    assert summary["history"][0]["episodes"] == 1 and summary["samples_written"] > 0

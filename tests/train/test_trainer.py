@@ -1,0 +1,280 @@
+"""ContinualTrainer pieces without the simulator: config errors, schedules, checkpoint / resume.
+
+The crash-safety tests drive the trainer's own insert / stage / checkpoint methods on synthetic
+scenes (no rollouts), so they are fast; tests/e2e/test_continual_train.py does the same with real
+collection and a SIGKILL.
+"""
+
+from __future__ import annotations
+
+import copy
+import importlib.util
+import os
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+from caps_rl.config import ConfigError, TrainConfig, beta_at, latest_checkpoint, to_config
+from caps_rl.sim.scenarios import FAMILIES, RARE_FAMILIES
+from caps_rl.sim.scene import FUTURE_STEPS, N_POINTS, PAST_STEPS, empty_scene
+from caps_rl.train.trainer import ContinualTrainer, eval_specs, round_specs
+
+ROOT = Path(__file__).resolve().parents[2]
+TINY_MODEL = {
+    "encoder": {"d_model": 16, "n_heads": 2, "n_layers": 1, "subgraph_layers": 1, "dim_feedforward": 32},
+    "decoder": {"hidden": 16, "target_hidden": 16, "n_top_targets": 4, "map_point_stride": 4},
+    "vq": {"n_codes": 8, "dead_after": 5, "restart_buffer": 256},
+}
+
+
+def _merge(base: dict, over: dict) -> dict:
+    for k, v in over.items():
+        if isinstance(v, dict) and isinstance(base.get(k), dict):
+            _merge(base[k], v)
+        else:
+            base[k] = v
+    return base
+
+
+def tiny_cfg(run_dir, **over) -> dict:
+    cfg = {
+        "rounds": 3, "run_dir": str(run_dir), "progress": False,
+        "collect": {"workers": 0, "episodes_per_round": 1},
+        "buffer": {"capacity": 50},
+        "sampler": {"name": "caps", "num_clusters": 8},
+        "model": copy.deepcopy(TINY_MODEL),
+        "stage1": {"steps": 2, "batch_size": 8, "relabel_batch_size": 32},
+        "stage2": {"steps": 2, "batch_size": 8},
+        "eval": {"every": 0},
+        "logger": {"mode": "disabled"},
+    }
+    return _merge(cfg, copy.deepcopy(over))
+
+
+def synthetic(n: int, episode: int, seed: int = 0):
+    """n scene samples of one episode on a straight 3-lane road (contract keys, finite)."""
+    g = torch.Generator().manual_seed(seed + episode)
+    td = empty_scene().expand(n).clone()
+    v = 5.0 + 20.0 * torch.rand(n, generator=g)
+    t = 0.2 * torch.arange(1, FUTURE_STEPS + 1)
+    plan = torch.zeros(n, FUTURE_STEPS, 4)
+    plan[..., 0] = v[:, None] * t
+    plan[..., 3] = v[:, None]
+    td["expert_plan"], td["ego_future"] = plan, plan.clone()
+    td["ego_future_mask"][:] = True
+    td["ego_past"][..., 0] = v[:, None] * 0.2 * (torch.arange(PAST_STEPS) - PAST_STEPS + 1)
+    td["ego_past"][..., 2] = 1.0
+    td["ego_past"][..., 4] = v[:, None]
+    for i, y in enumerate((-4.0, 0.0, 4.0)):
+        td["map"][:, i, :, 0] = -10.0 + 5.0 * torch.arange(N_POINTS).float()
+        td["map"][:, i, :, 1] = y
+        td["map"][:, i, :, 2] = 5.0
+        td["map"][:, i, :, 4] = float(y == 0.0)
+        td["map"][:, i, :, 5] = 30.0
+        td["map_mask"][:, i] = True
+    td["route"][..., 0] = 5.0 * torch.arange(20).float()
+    td["route_mask"][:] = True
+    td["meta", "episode"] = torch.full((n,), episode)
+    td["meta", "step"] = torch.arange(n)
+    td["meta", "family"] = torch.full((n,), episode % len(FAMILIES))
+    td["expert_driven"] = torch.ones(n, dtype=torch.bool)
+    return td
+
+
+def fake_round(tr: ContinualTrainer, r: int, n: int = 20) -> None:
+    """What run_round does, with synthetic samples in place of collection."""
+    tr._round_slots, tr._round_w0 = [], tr.samples_written
+    tr.insert(synthetic(n, episode=r * 1000))
+    tr.stage1(r)
+    tr.stage2(r)
+    tr.history.append({"round": r})
+    tr.round = r + 1
+    tr.save_checkpoint()
+
+
+def buffer_view(tr: ContinualTrainer) -> dict:
+    st = tr.rb.storage.get(torch.arange(len(tr.rb)))
+    return {
+        "pairs": list(zip(st.get(("meta", "episode")).tolist(), st.get(("meta", "step")).tolist(), strict=True)),
+        "cluster_id": st.get("cluster_id").tolist(),
+        "plan": st.get("expert_plan").clone(),
+    }
+
+
+# ----------------------------------------------------------------------------- config
+
+
+@pytest.mark.parametrize(
+    ("over", "key"),
+    [
+        ({"rounds": -1}, "rounds"),
+        ({"rounds": "many"}, "rounds"),
+        ({"no_such_key": 1}, "no_such_key"),
+        ({"sampler": {"alpha": -0.5}}, "sampler.alpha"),
+        ({"sampler": {"name": "best"}}, "sampler.name"),
+        ({"collect": {"backend": "mpi"}}, "collect.backend"),
+        ({"collect": {"backend": "ray", "workers": 0}}, "collect.workers"),
+        ({"collect": {"beta": {"schedule": "cosine"}}}, "collect.beta.schedule"),
+        ({"collect": {"beta": {"min": 1.5}}}, "collect.beta.min"),
+        ({"stage2": {"lr": 0.0}}, "stage2.lr"),
+        ({"eval": {"suite": "train_mix"}}, "eval.suite"),
+        ({"model": {"encoder": {"d_model": 0}}}, "model.encoder.d_model"),
+        ({"model": {"decoder": {"bogus": 1}}}, "model.decoder.bogus"),
+        ({"model": {"vq": {"n_codes": 16}}}, "model.vq.n_codes"),
+        ({"logger": {"mode": "cloud"}}, "logger.mode"),
+        ({"resume": True}, "resume"),
+    ],
+)
+def test_bad_config_names_the_key_and_writes_nothing(tmp_path, over, key):
+    run_dir = tmp_path / "run"
+    with pytest.raises(ConfigError) as err:
+        ContinualTrainer(tiny_cfg(run_dir, **over))
+    assert err.value.key == key, str(err.value)
+    assert str(err.value).startswith(key)
+    assert not run_dir.exists()
+
+
+def test_defaults_are_valid_and_typed():
+    cfg = to_config({})
+    assert isinstance(cfg, TrainConfig) and cfg.rounds >= 1 and cfg.sampler.name == "caps"
+    assert cfg.model.vq.n_codes == cfg.sampler.num_clusters
+
+
+def _script():
+    spec = importlib.util.spec_from_file_location("continual_train_script", ROOT / "scripts" / "continual_train.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+@pytest.mark.parametrize(
+    ("args", "code", "key"),
+    [
+        (["no_such_key=1"], 1, "no_such_key"),
+        (["rounds=abc"], 1, "rounds"),
+        (["rounds=-2"], 2, "rounds"),
+        (["sampler.alpha=-1"], 2, "sampler.alpha"),
+        (["resume=true"], 2, "resume"),
+    ],
+)
+def test_script_exits_nonzero_naming_the_key(tmp_path, monkeypatch, capsys, args, code, key):
+    run_dir = tmp_path / "run"
+    monkeypatch.setattr(sys, "argv", ["continual_train.py", f"run_dir={run_dir}", *args])
+    monkeypatch.chdir(tmp_path)
+    with pytest.raises(SystemExit) as err:
+        _script().main()
+    assert err.value.code == code
+    assert key in capsys.readouterr().err
+    assert not run_dir.exists() and os.listdir(tmp_path) == []
+
+
+# ----------------------------------------------------------------------------- schedules, specs
+
+
+def test_beta_schedules_start_with_the_expert():
+    from caps_rl.config import BetaConfig
+
+    for schedule in ("constant", "linear", "exponential"):
+        assert beta_at(BetaConfig(schedule=schedule), 0) == 1.0
+    assert beta_at(BetaConfig("constant", value=0.3), 5) == 0.3
+    assert [beta_at(BetaConfig("linear", decay_rounds=4), r) for r in (1, 2, 4, 9)] == [0.75, 0.5, 0.0, 0.0]
+    assert beta_at(BetaConfig("exponential", decay=0.5), 3) == 0.125
+    assert beta_at(BetaConfig("exponential", decay=0.5, min=0.2), 3) == 0.2
+
+
+def test_round_specs_are_deterministic_and_keep_the_rare_share():
+    assert round_specs(0, 3, 6) == round_specs(0, 3, 6)
+    assert round_specs(0, 3, 6) != round_specs(1, 3, 6)
+    run = [s for r in range(50) for s in round_specs(0, r, 6)]  # 300 episodes, rounds of 6
+    assert len({(s.family, s.seed) for s in run}) == len(run)
+    rare = sum(s.family in RARE_FAMILIES for s in run) / len(run)
+    assert 0.05 <= rare <= 0.11  # the natural ~8 %, also with tiny rounds
+
+
+def test_eval_limit_spreads_over_families():
+    specs = eval_specs("quick", 11)
+    assert len(specs) == 11 and {s.family for s in specs} == set(FAMILIES)
+    assert len(eval_specs("quick", None)) == 44
+
+
+# ----------------------------------------------------------------------------- insertion, checkpoints
+
+
+def test_non_finite_samples_are_refused_and_counted(tmp_path):
+    tr = ContinualTrainer(tiny_cfg(tmp_path / "run"))
+    tr._open_run_dir()
+    td = synthetic(10, episode=1)
+    td["ego_past"][3, 0, 0] = float("nan")
+    td["map"][7, 0, 0, 1] = float("inf")
+    added, refused = tr.insert(td)
+    assert (added, refused) == (8, 2)
+    assert tr.refused == 2 and tr.samples_written == 8 and len(tr.rb) == 8
+    steps = tr.rb.storage.get(torch.arange(8)).get(("meta", "step")).tolist()
+    assert 3 not in steps and 7 not in steps
+
+
+@pytest.mark.parametrize("sampler", ["caps", "endpoint", "per", "uniform"])
+def test_resume_rebuilds_buffer_sampler_and_models(tmp_path, sampler):
+    over = {"sampler": {"name": sampler, "num_clusters": 8}}
+    tr = ContinualTrainer(tiny_cfg(tmp_path / "run", **over))
+    tr._open_run_dir()
+    for r in range(5):  # 100 samples into a capacity of 50: overwrite across rounds
+        fake_round(tr, r)
+    before = buffer_view(tr)
+    assert tr.samples_written == 100 and len(tr.rb) == 50
+    assert sorted(os.listdir(tmp_path / "run" / "checkpoints")) == ["round_0003", "round_0004"]
+    # round 0's log is overwritten in both kept checkpoints (written 80 and 100): pruned; round 1's
+    # samples 30..39 are still in the buffer of checkpoint round_0003: kept
+    assert sorted(os.listdir(tmp_path / "run" / "data")) == [f"round_000{r}" for r in range(1, 5)]
+    planner = {k: v.clone() for k, v in tr.planner.state_dict().items()}
+    g = torch.Generator().manual_seed(5)
+    tr.rb.set_rng(g)
+    draw = tr.rb.sample(16).get("index").tolist()
+
+    tr2 = ContinualTrainer(tiny_cfg(tmp_path / "run", **over))  # same run_dir: resumes
+    tr2._open_run_dir()
+    assert tr2.round == 5 and tr2.resumed_at == 5 and tr2.samples_written == 100
+    after = buffer_view(tr2)
+    assert after["pairs"] == before["pairs"] and after["cluster_id"] == before["cluster_id"]
+    assert torch.equal(after["plan"], before["plan"])
+    assert all(torch.equal(planner[k], v) for k, v in tr2.planner.state_dict().items())
+    tr2.rb.set_rng(torch.Generator().manual_seed(5))
+    assert tr2.rb.sample(16).get("index").tolist() == draw  # sampler state restored exactly
+    assert tr2.label(synthetic(4, episode=9)).tolist() == tr.label(synthetic(4, episode=9)).tolist()
+
+
+def test_a_crash_mid_round_leaves_the_last_complete_round(tmp_path):
+    cfg = tiny_cfg(tmp_path / "run")
+    tr = ContinualTrainer(cfg)
+    tr._open_run_dir()
+    for r in range(2):
+        fake_round(tr, r, n=20)
+    before = buffer_view(tr)
+    # round 2 starts, writes 30 samples (overwriting 10 of round 0), re-clusters, then "dies"
+    tr._round_slots, tr._round_w0 = [], tr.samples_written
+    tr.insert(synthetic(30, episode=2000))
+    tr.stage1(2)
+    del tr
+    assert latest_checkpoint(str(tmp_path / "run")).endswith("round_0001")
+
+    tr2 = ContinualTrainer(cfg)
+    tr2._open_run_dir()
+    assert tr2.round == 2 and len(tr2.rb) == 40
+    assert buffer_view(tr2)["pairs"] == before["pairs"]  # nothing of round 2, nothing of 0/1 lost
+    assert buffer_view(tr2)["cluster_id"] == before["cluster_id"]
+    fake_round(tr2, 2, n=30)  # the redo: same episode ids, written once
+    pairs = buffer_view(tr2)["pairs"]
+    assert len(pairs) == len(set(pairs)) == 50
+
+
+def test_changed_frozen_key_on_resume_is_an_error(tmp_path):
+    tr = ContinualTrainer(tiny_cfg(tmp_path / "run"))
+    tr._open_run_dir()
+    fake_round(tr, 0)
+    with pytest.raises(ConfigError, match="buffer.capacity"):
+        ContinualTrainer(tiny_cfg(tmp_path / "run", buffer={"capacity": 60}))
+    with pytest.raises(ConfigError, match="resume"):
+        ContinualTrainer(tiny_cfg(tmp_path / "run", resume=False))
+    ContinualTrainer(tiny_cfg(tmp_path / "run", rounds=5, resume=True))  # more rounds is fine
