@@ -74,6 +74,7 @@ AGENT_ACCEL_S = 2.0  # [s] ... for at most this long (and up to their target spe
 GIVE_WAY_FACTOR = 1.5  # [-] a braking agent that can stop at its lane end braking < this x its decel does
 GIVE_WAY_MIN_ROOM = 5.0  # [m] ... unless it is already this close to its lane end (it goes on)
 SIDE_MERGE_DH = 0.2  # [rad] a lane joining the ego's path this much more sharply than the ego's is a side road
+GIVE_WAY_TIME_S = 2.0  # [s] side-road traffic gives way to an ego this close (in time) to the merge node
 DEFAULT_LIMIT = 20.0  # [m/s] speed limit of a lane without one
 
 # -- scoring ----------------------------------------------------------------------------------
@@ -397,6 +398,7 @@ class Expert:
         xy, _ = _along(seq["pts"], seq["arc"], s)
         which = np.minimum(np.searchsorted(seq["ends"], s), len(seq["limits"]) - 1)
         dead = float(seq["arc"][-1] - a0) if seq["dead"] else np.inf
+        self._a0 = a0
         ahead = seq["junctions"] - a0
         ahead = ahead[ahead > -0.5]
         self._junction = float(ahead[0]) if ahead.size else np.inf  # station of the next junction node
@@ -421,11 +423,14 @@ class Expert:
 
     # -- 2. forecasts -------------------------------------------------------------------------
     @staticmethod
-    def _through_nodes(cache, lanes) -> dict:
-        """Nodes the ego's lane sequence passes -> heading change of the ego there [rad]."""
+    def _through_nodes(cache, seq, a0, v0) -> dict:
+        """Nodes the ego reaches within GIVE_WAY_TIME_S -> (lane in, lane out, ego heading change)."""
         net = cache.network
+        lanes = seq["lane_list"]
         out = {}
-        for a, b in zip(lanes[:-1], lanes[1:]):
+        for a, b, end in zip(lanes[:-1], lanes[1:], seq["ends"][:-1], strict=True):
+            if not (0.0 <= end - a0 <= max(v0, 1.0) * GIVE_WAY_TIME_S):
+                continue
             la, lb = net.get_lane(a), net.get_lane(b)
             out[a[1]] = (a, b, abs(float(wrap_angle(lb.heading_at(0.0) - la.heading_at(la.length)))))
         return out
@@ -618,7 +623,7 @@ class Expert:
             s_l, lat_l = lane.local_coordinates(ego.position)
             xy, dead_end, lim = self._centreline(scenario, cache, roads, costs, k, index, s_l)
             if j == cur_id:
-                junction = self._junction
+                junction, self._a0_cur = self._junction, self._a0
             cent.append(xy)
             dead.append(dead_end)
             limits.append(lim)
@@ -638,7 +643,7 @@ class Expert:
 
         # 2. forecasts, projected on every target centreline (Frenet: station, lateral offset)
         seq0 = self._sequence(scenario, cache, roads, costs, k, cur_index)
-        through = self._through_nodes(cache, seq0["lane_list"])
+        through = self._through_nodes(cache, seq0, self._a0_cur, v0)
         objs, a_xy, a_head, a_speed, a_len, a_wid, a_lanes = self._forecast(scenario, cache, times, through)
         n_a = len(objs)
         if n_a:
