@@ -1204,6 +1204,7 @@ def _build_exit(scn: Scenario, road: Road, rng) -> _Layout:
 # roundabout-v0 map (RoundaboutEnv._make_road): circle lanes 0 (r 20) and 1 (r 24); entries
 # <d>er-<d>es (straight) -> <d>es-<d>e (sine); exits <d>x-<d>xs (sine) -> <d>xs-<d>xr.
 ROUNDABOUT_CIRCLE_LIMIT = 12.0  # [m/s] (highway-env: 20, its traffic drives 16)
+ROUNDABOUT_RING_DENSITY = 0.45  # chance of a circulating car per ring road at the start
 ROUNDABOUT_ACCESS_LIMIT = 15.0  # [m/s]
 _ROUNDABOUT_CIRCLE = ("se", "ex", "ee", "nx", "ne", "wx", "we", "sx")
 _ROUNDABOUT_EXITS = {"right": "ex", "straight": "nx", "left": "wx"}
@@ -1237,7 +1238,7 @@ def _build_roundabout(scn: Scenario, road: Road, rng) -> _Layout:
     # circulating traffic, then traffic entering from the other three arms
     # circulating traffic on the outer ring lane (the one the entries join), no lane changes
     for road_ in [("we", "sx"), ("ex", "ee"), ("ee", "nx"), ("nx", "ne"), ("ne", "wx")]:
-        if rng.uniform() < 0.6:
+        if rng.uniform() < ROUNDABOUT_RING_DENSITY:
             li = (*road_, 1)
             lane = net.get_lane(li)
             s = float(rng.uniform(0.0, lane.length))
