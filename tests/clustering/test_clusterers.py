@@ -14,15 +14,6 @@ from caps_rl.data.synthetic import synthetic_scenes, tiny_stage1_config
 from caps_rl.models.planner import Stage1Model
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    """One torch thread: the tiny models gain nothing from more, a shared CPU loses a lot."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 def four_kinds_of_plans(n_per: int = 50, seed: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
     """Plans [4 n, 15, 4] of four motions (stop, slow, fast, lane change) with small noise."""
     g = torch.Generator().manual_seed(seed)

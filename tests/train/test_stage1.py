@@ -14,15 +14,6 @@ from caps_rl.train.losses import STAGE1_KEYS
 from caps_rl.train.stage1 import Stage1RunConfig, run_stage1
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    """One torch thread: the tiny models gain nothing from more, a shared CPU loses a lot."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 @torch.no_grad()
 def eval_loss(model, td) -> float:
     model.eval()

@@ -19,15 +19,6 @@ from caps_rl.train.stage2 import (
 )
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    """One torch thread: the tiny models gain nothing from more, a shared CPU loses a lot."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 def filled(tmp_path, name: str, n: int = 200, **kw):
     strategy = make_sampler(name, 256, num_clusters=2, **kw)
     rb = make_buffer(256, sampler=strategy.sampler, scratch_dir=tmp_path / name)
