@@ -66,6 +66,30 @@ def clip_and_step(model: torch.nn.Module, optimizer: torch.optim.Optimizer, grad
     return float(norm)
 
 
+class StepStats:
+    """Per-step scalars of a stage run: their means, the first and the last loss."""
+
+    def __init__(self, keys: tuple[str, ...]):
+        self.keys = keys
+        self.sums: dict[str, float] = {}
+        self.first = self.last = float("nan")
+
+    def add(self, step: int, out: dict[str, torch.Tensor], grad_norm: float) -> float:
+        """Records one step's outputs; returns its loss."""
+        loss = float(out["loss"].detach())
+        self.first = loss if step == 0 else self.first
+        self.last = loss
+        for k in self.keys:
+            if k in out:
+                self.sums[k] = self.sums.get(k, 0.0) + float(out[k].detach())
+        self.sums["grad_norm"] = self.sums.get("grad_norm", 0.0) + grad_norm
+        return loss
+
+    def summary(self, steps: int) -> dict[str, float]:
+        means = {k: v / max(steps, 1) for k, v in self.sums.items()}
+        return {**means, "steps": steps, "loss_first": self.first, "loss_last": self.last}
+
+
 def seed_buffer(rb, seed: int | None) -> torch.Generator | None:
     """A generator for this phase's draws, also set on the buffer (its sampler draws from it)."""
     if seed is None:

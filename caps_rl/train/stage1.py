@@ -16,7 +16,7 @@ from dataclasses import dataclass
 
 import torch
 
-from caps_rl.train.common import StageRunConfig, clip_and_step, make_optimizer, resolve
+from caps_rl.train.common import StageRunConfig, StepStats, clip_and_step, make_optimizer, resolve
 from caps_rl.train.losses import STAGE1_KEYS, finite_or_raise, model_batch
 
 LOG_KEYS = ("loss", "planner_loss", "vq_loss", "vq_recon", "vq_commitment", "tnt_target", "tnt_offset",
@@ -49,8 +49,7 @@ def run_stage1(model, buffer, cfg=None, *, optimizer=None, strategy=None) -> dic
     gen = torch.Generator().manual_seed(cfg.seed if cfg.seed is not None else torch.seed() % 2**31)
     from tqdm import tqdm
 
-    sums: dict[str, float] = {}
-    first = last = float("nan")
+    step_stats = StepStats(LOG_KEYS)
     t0 = time.perf_counter()
     bar = tqdm(range(cfg.steps), desc="stage I", unit="step", disable=not cfg.progress, dynamic_ncols=True)
     out = {}
@@ -62,23 +61,13 @@ def run_stage1(model, buffer, cfg=None, *, optimizer=None, strategy=None) -> dic
         optimizer.zero_grad(set_to_none=True)
         out["loss"].backward()
         grad_norm = clip_and_step(model, optimizer, cfg.grad_clip)
-        loss = float(out["loss"].detach())
-        first = loss if step == 0 else first
-        last = loss
-        for k in LOG_KEYS:
-            if k in out:
-                sums[k] = sums.get(k, 0.0) + float(out[k].detach())
-        sums["grad_norm"] = sums.get("grad_norm", 0.0) + grad_norm
+        loss = step_stats.add(step, out, grad_norm)
         if step % 10 == 0:
             bar.set_postfix(loss=f"{loss:.3f}", ppl=f"{float(out['perplexity']):.1f}", live=int(out["live_codes"]))
     bar.close()
     train_s = time.perf_counter() - t0
-    steps = max(cfg.steps, 1)
-    stats = {k: v / steps for k, v in sums.items()}
+    stats = step_stats.summary(cfg.steps)
     stats.update(
-        steps=cfg.steps,
-        loss_first=first,
-        loss_last=last,
         perplexity=model.vq.perplexity,
         live_codes=model.vq.live_codes,
         restarts=model.vq.restarts,

@@ -18,7 +18,14 @@ from typing import Any
 
 import torch
 
-from caps_rl.train.common import StageRunConfig, clip_and_step, make_optimizer, resolve, seed_buffer
+from caps_rl.train.common import (
+    StageRunConfig,
+    StepStats,
+    clip_and_step,
+    make_optimizer,
+    resolve,
+    seed_buffer,
+)
 from caps_rl.train.losses import (
     PLANNER_KEYS,
     DrawStats,
@@ -57,8 +64,7 @@ def run_stage2(planner, optimizer, buffer, cfg=None, *, strategy=None) -> dict[s
     from tqdm import tqdm
 
     draws = DrawStats()
-    sums: dict[str, float] = {}
-    first = last = float("nan")
+    step_stats = StepStats(LOG_KEYS)
     sample_s = train_s = 0.0
     bar = tqdm(range(cfg.steps), desc="stage II", unit="step", disable=not cfg.progress, dynamic_ncols=True)
     for step in bar:
@@ -76,23 +82,13 @@ def run_stage2(planner, optimizer, buffer, cfg=None, *, strategy=None) -> dict[s
         sample_s += t1 - t0
         train_s += t2 - t1
         draws.add(batch, weights)
-        loss = float(out["loss"].detach())
-        first = loss if step == 0 else first
-        last = loss
-        for k in LOG_KEYS:
-            if k in out:
-                sums[k] = sums.get(k, 0.0) + float(out[k].detach())
-        sums["grad_norm"] = sums.get("grad_norm", 0.0) + grad_norm
+        loss = step_stats.add(step, out, grad_norm)
         if step % 10 == 0:
             bar.set_postfix(loss=f"{loss:.3f}")
     bar.close()
-    steps = max(cfg.steps, 1)
     wall = sample_s + train_s
-    stats = {k: v / steps for k, v in sums.items()}
+    stats = step_stats.summary(cfg.steps)
     stats.update(
-        steps=cfg.steps,
-        loss_first=first,
-        loss_last=last,
         sample_s=sample_s,
         train_s=train_s,
         sample_time_share=sample_s / wall if wall > 0 else 0.0,
