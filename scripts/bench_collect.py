@@ -1,13 +1,21 @@
-"""Collection throughput against raw env stepping, one process run, same scenarios.
+"""Collection throughput against raw env stepping: same scenarios, same machine, one run.
 
-    python scripts/bench_collect.py [N_EPISODES]
+    python scripts/bench_collect.py [episodes=24] [model=run|full] [output=bench_collect.json]
 
-raw:   Scenario.step x 2 per sample (one replan) driven by the Tracker on a fixed plan (straight ahead at
-       the start speed), no expert, no scene tensors: the simulator's own cost.
-collect: caps_rl.data.collect.iter_episodes (DrivingEnv in TorchRL collector workers): scene tensors,
-       the expert's label at every state, hindsight; driver = learned planner (beta 0) or expert (beta 1);
-       workers = 1 and 2.
-Samples/s = samples / wall time, workers started (and warmed up) before timing.
+raw:     the simulator alone: Scenario.step x 2 per sample (one replan), driven by the Tracker on a
+         fixed plan (straight ahead at the start speed); no expert, no scene tensors, no TorchRL.
+collect: `caps_rl.data.collect.EpisodeCollector` (DrivingEnv in TorchRL collector workers): scene
+         tensors, the expert's label at every state, hindsight, episode assembly in this process;
+         driver = the learned planner (beta 0) or the expert (beta 1); 1 and 2 worker processes,
+         started and warmed up before timing.
+model:   run = the planner of `configs/continual_train.yaml` (what the README's main command
+         trains); full = the `caps_rl.config.ModelConfig` defaults (d_model 128, 3 layers). Its
+         weights are untrained: only the cost matters here.
+
+The scenarios are the trainer's: `round_specs(0, r, 6)` for r = 0, 1, ... (train_mix). Use enough
+episodes that the two workers finish together: with 6, one worker idles while the other runs the
+longest episode, which measures the imbalance of the round, not the throughput.
+Samples/s = samples / wall time. Goals (issue 5): collect >= 0.6 x raw, 2 workers >= 1.7 x 1.
 """
 
 from __future__ import annotations
@@ -15,90 +23,134 @@ from __future__ import annotations
 import json
 import sys
 import time
+from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
 import torch
 
+from caps_rl.cli import parse_key_values
 
-def raw_rate(specs, lengths):
+ROOT = Path(__file__).resolve().parents[1]
+DEFAULTS = {"episodes": 24, "model": "run", "output": ""}
+MODELS = ("run", "full")
+EPISODES_PER_ROUND = 6  # round_specs block size: the default run's collect.episodes_per_round
+
+
+def parse_args(argv: list[str]) -> dict:
+    cfg = parse_key_values(argv, DEFAULTS, minimum={"episodes": 2})  # one episode per worker
+    if cfg["model"] not in MODELS:
+        raise SystemExit(f"model={cfg['model']!r}; valid: {', '.join(MODELS)}")
+    return cfg
+
+
+def planner_config(model: str):
+    """The PlannerConfig of `model` (see the module docstring)."""
+    from omegaconf import OmegaConf
+
+    from caps_rl.config import to_config
+    from caps_rl.models.planner import PlannerConfig
+
+    if model == "run":
+        run = OmegaConf.load(ROOT / "configs" / "continual_train.yaml")
+        m = to_config({"model": OmegaConf.to_container(run.model, resolve=False) | {"vq": {}}}).model
+    else:
+        m = to_config({}).model
+    return PlannerConfig(encoder=replace(m.encoder, use_future=False), decoder=m.decoder)
+
+
+def raw_rate(specs, lengths) -> tuple[int, float]:
+    """(samples, seconds) of the simulator alone, each episode cut at the collected length."""
     from caps_rl.sim.control import Tracker, plan_to_world
     from caps_rl.sim.scenarios import Scenario
+    from caps_rl.sim.scene import CONTROL_STEPS_PER_REPLAN, FUTURE_STEPS, REPLAN_DT
 
     n = 0
     t0 = time.perf_counter()
-    for spec, T in zip(specs, lengths, strict=True):
+    for spec, length in zip(specs, lengths, strict=True):
         sc = Scenario(spec)
-        sc.reset()
-        tr = Tracker()
+        tracker = Tracker()
         v0 = float(sc.ego.speed)
-        t = 0.2 * np.arange(1, 16)
+        t = REPLAN_DT * np.arange(1, FUTURE_STEPS + 1)
         plan = np.stack([v0 * t, 0 * t, 0 * t, v0 + 0 * t], -1)
-        for _ in range(T):
+        done = False
+        for _ in range(length):
             ego = sc.ego
-            pw = plan_to_world(plan, ego.position[0], ego.position[1], ego.heading)
-            for _ in range(2):
+            plan_world = plan_to_world(plan, ego.position[0], ego.position[1], ego.heading)
+            for _ in range(CONTROL_STEPS_PER_REPLAN):
                 ego = sc.ego
-                a, s = tr.act(pw, ego.position[0], ego.position[1], ego.heading, ego.speed)
-                sc.step(a, s)
-                if sc.status()["done"]:
+                sc.step(*tracker.act(plan_world, ego.position[0], ego.position[1], ego.heading, ego.speed))
+                done = sc.status()["done"]
+                if done:
                     break
             n += 1
-            if sc.status()["done"]:
+            if done:
                 break
     return n, time.perf_counter() - t0
 
 
-def collect_rate(col, specs, planner, beta, ids):
+def collect_rate(collector, specs, planner, beta: float, ids) -> tuple[int, float, dict[int, int]]:
+    """(samples, seconds, length per episode id) of one collection call."""
     from caps_rl.data.collect import CollectStats
 
     stats = CollectStats()
     lengths = {}
     t0 = time.perf_counter()
-    for r in col.collect(specs, episode_ids=ids, beta=beta, planner=planner, stats=stats):
-        if r.samples is not None:
-            lengths[r.episode] = r.steps
-    wall = time.perf_counter() - t0
-    return stats.samples, wall, [lengths.get(i, 0) for i in ids]
+    for result in collector.collect(specs, episode_ids=ids, beta=beta, planner=planner, stats=stats):
+        if result.samples is not None:
+            lengths[result.episode] = result.steps
+    if stats.dropped:
+        raise RuntimeError(f"benchmark collection dropped episodes: {stats.errors}")
+    return stats.samples, time.perf_counter() - t0, lengths
 
 
-def main():
-    torch.set_num_threads(1)
-    from dataclasses import replace
-
-    from caps_rl.config import to_config
-    from caps_rl.models.planner import Planner, PlannerConfig
+def run(cfg: dict) -> dict:
+    from caps_rl.data.collect import CollectConfig, EpisodeCollector
+    from caps_rl.models.planner import Planner
     from caps_rl.train.trainer import round_specs
 
-    n_eps = int(sys.argv[1]) if len(sys.argv) > 1 else 6
-    specs = [s for r in range(4) for s in round_specs(0, r, 6)][:n_eps]
-    m = to_config({}).model  # default trainer model sizes (untrained weights: cost is what matters)
+    n = cfg["episodes"]
+    rounds = -(-n // EPISODES_PER_ROUND)
+    specs = [s for r in range(rounds) for s in round_specs(0, r, EPISODES_PER_ROUND)][:n]
     torch.manual_seed(0)
-    planner = Planner(PlannerConfig(encoder=replace(m.encoder, use_future=False), decoder=m.decoder))
-    out = {}
-    from caps_rl.data.collect import CollectConfig, EpisodeCollector
+    planner = Planner(planner_config(cfg["model"])).eval()
+    ids = list(range(n))
+    out: dict[str, tuple[int, float]] = {}
+    learner_lengths: dict[int, int] = {}
+    for workers in (1, 2):
+        with EpisodeCollector(CollectConfig(workers=workers, progress=False), planner_cfg=planner.cfg) as col:
+            warm = list(range(10_000, 10_000 + workers))  # start the workers and build their planners
+            collect_rate(col, specs[:workers], planner, 0.0, warm)
+            samples, wall, learner_lengths = collect_rate(col, specs, planner, 0.0, ids)
+            out[f"collect_learner_{workers}w"] = (samples, wall)
+            samples, wall, _ = collect_rate(col, specs, planner, 1.0, [i + n for i in ids])
+            out[f"collect_expert_{workers}w"] = (samples, wall)
+        if workers == 1:  # on the learner's episode lengths, between the two collector runs
+            out["raw_fixed_plan"] = raw_rate(specs, [learner_lengths[i] for i in ids])
+    rate = {k: s / w for k, (s, w) in out.items()}
+    ratios = {
+        "learner_1w_over_raw": rate["collect_learner_1w"] / rate["raw_fixed_plan"],
+        "expert_1w_over_raw": rate["collect_expert_1w"] / rate["raw_fixed_plan"],
+        "learner_2w_over_1w": rate["collect_learner_2w"] / rate["collect_learner_1w"],
+        "expert_2w_over_1w": rate["collect_expert_2w"] / rate["collect_expert_1w"],
+    }
+    params = sum(p.numel() for p in planner.parameters())
+    return {"episodes": n, "model": cfg["model"], "planner_params": params, "runs": out,
+            "samples_per_s": rate, "ratios": ratios}
 
-    lengths = None
-    for w in (1, 2):
-        with EpisodeCollector(CollectConfig(workers=w, progress=False), planner_cfg=planner.cfg) as col:
-            collect_rate(col, specs[:w], planner, 0.0, list(range(1000, 1000 + w)))  # warm-up: start workers
-            ids = list(range(len(specs)))
-            n, t, L = collect_rate(col, specs, planner, 0.0, ids)
-            out[f"collect_learner_{w}w"] = (n, t)
-            lengths = lengths or L
-            n, t, _ = collect_rate(col, specs, planner, 1.0, [i + 100 for i in ids])
-            out[f"collect_expert_{w}w"] = (n, t)
-        if w == 1:
-            n, t = raw_rate(specs, lengths)
-            out["raw_fixed_plan"] = (n, t)
-    rates = {k: n / w for k, (n, w) in out.items()}
-    for k, (n, w) in out.items():
-        print(f"{k:22s} {n:5d} samples {w:7.1f} s {n / w:7.1f} samples/s")
-    print(f"learner 1w / raw = {rates['collect_learner_1w'] / rates['raw_fixed_plan']:.2f}")
-    print(f"expert 1w / raw = {rates['collect_expert_1w'] / rates['raw_fixed_plan']:.2f}")
-    print(f"learner 2w / 1w = {rates['collect_learner_2w'] / rates['collect_learner_1w']:.2f}")
-    print(f"expert 2w / 1w = {rates['collect_expert_2w'] / rates['collect_expert_1w']:.2f}")
-    print(json.dumps(rates))
+
+def main(argv: list[str]) -> None:
+    torch.set_num_threads(1)
+    cfg = parse_args(argv)
+    res = run(cfg)
+    print(f"{res['episodes']} episodes, planner model={res['model']} ({res['planner_params']:,} parameters)")
+    for key, (samples, wall) in res["runs"].items():
+        print(f"{key:22s} {samples:6d} samples {wall:7.1f} s {samples / wall:7.1f} samples/s")
+    for key, value in res["ratios"].items():
+        print(f"{key:22s} {value:.2f}")
+    if cfg["output"]:
+        Path(cfg["output"]).write_text(json.dumps(res, indent=1))
 
 
 if __name__ == "__main__":
-    main()
+    main(sys.argv[1:])

@@ -18,6 +18,7 @@ import time
 
 import numpy as np
 
+from caps_rl.cli import parse_key_values
 from caps_rl.sim.control import Tracker, plan_to_world
 from caps_rl.sim.expert import Expert
 from caps_rl.sim.scenarios import FAMILIES, Scenario, ScenarioSpec
@@ -27,20 +28,7 @@ REPLAN_EVERY = 2  # [steps] 0.2 s between plans
 
 
 def parse_args(argv: list[str]) -> dict:
-    cfg = dict(DEFAULTS)
-    for arg in argv:
-        key, sep, value = arg.partition("=")
-        if not sep or key not in DEFAULTS:
-            raise SystemExit(f"bad argument {arg!r}: use key=value with key in {sorted(DEFAULTS)}")
-        if isinstance(DEFAULTS[key], int):
-            try:
-                cfg[key] = int(value)
-            except ValueError:
-                raise SystemExit(f"{key} must be an int, got {value!r}") from None
-            if cfg[key] < (1 if key in ("seeds", "max_steps") else 0):
-                raise SystemExit(f"{key} must be positive, got {value!r}")
-        else:
-            cfg[key] = value
+    cfg = parse_key_values(argv, DEFAULTS, minimum={"seeds": 1, "max_steps": 1, "seed0": 0})
     fams = list(FAMILIES) if cfg["families"] == "all" else cfg["families"].split(",")
     bad = [f for f in fams if f not in FAMILIES]
     if bad:

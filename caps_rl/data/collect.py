@@ -99,28 +99,30 @@ class MixedPolicy(TensorDictModuleBase):
         self.planner_cfg = planner_cfg
         self.weights = weights if weights is not None else {}
         self.version = 0
-        self.policy = None
+        self.policy = None  # the Planner, built at the first learner frame
         self.in_keys = ["expert_plan", EXPERT_KEY, VERSION_KEY, ("meta", "episode"), ("info", "error")]
         self.out_keys = ["action"]
 
-    def _planner_policy(self, version: int):
-        from caps_rl.models.planner import Planner, PlannerPolicy
+    def _planner(self, version: int):
+        from caps_rl.models.planner import Planner
 
         if self.planner_cfg is None:
             raise RuntimeError("a learner-driven episode reached a collector built without planner_cfg")
         if self.policy is None:
-            self.policy = PlannerPolicy(Planner(self.planner_cfg).eval())
+            self.policy = Planner(self.planner_cfg).eval()
         if version != self.version:
             try:
                 state = self.weights[version]
             except KeyError as exc:
                 raise RuntimeError(f"planner weights version {version} not published") from exc
-            self.policy.planner.load_state_dict(state)
+            self.policy.load_state_dict(state)
             self.version = version
         return self.policy
 
-    @torch.no_grad()
+    @torch.inference_mode()
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        from caps_rl.models.planner import PLANNER_IN_KEYS
+
         batch = tensordict.batch_size
         flat = tensordict.reshape(-1)
         action = flat.get("expert_plan").clone()
@@ -130,12 +132,15 @@ class MixedPolicy(TensorDictModuleBase):
             & ~flat.get(("info", "error")).reshape(-1).bool()
         )
         if bool(learner.any()):
+            scene = flat.select(*PLANNER_IN_KEYS)  # only what the planner reads: no copy of the rest
             versions = flat.get(VERSION_KEY).reshape(-1)
             for version in torch.unique(versions[learner]).tolist():
-                idx = (learner & (versions == version)).nonzero().squeeze(-1)
-                sub = flat[idx].clone()
-                self._planner_policy(int(version))(sub)
-                action[idx] = sub.get("action").to(action)
+                rows = learner & (versions == version)
+                if bool(rows.all()):  # one env per worker: every frame, no gather
+                    action = self._planner(int(version)).plan(scene).to(action)
+                else:
+                    idx = rows.nonzero().squeeze(-1)
+                    action[idx] = self._planner(int(version)).plan(scene[idx]).to(action)
         tensordict.set("action", action.reshape(*batch, *action.shape[1:]))
         return tensordict
 

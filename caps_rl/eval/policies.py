@@ -311,9 +311,8 @@ class PlannerDriver(PlanDriver):
 
         self.recorder.record(scenario)
         scene = build_scene(self.recorder, scenario).select(*PLANNER_IN_KEYS).unsqueeze(0)
-        with torch.no_grad():
-            plan = self.planner.plan(scene.to(self.device))[0]
-        return plan.detach().to("cpu", torch.float64).numpy()
+        plan = self.planner.plan(scene.to(self.device))[0]  # in inference mode
+        return plan.to("cpu", torch.float64).numpy()
 
 
 def _checkpoint_driver(checkpoint: str | None = None, **kw: Any) -> Driver:

@@ -118,11 +118,14 @@ def masked_max(x: Tensor, mask: Tensor) -> Tensor:
 
 
 def masked_max_nonneg(x: Tensor, mask: Tensor) -> Tensor:
-    """``masked_max`` for ``x >= 0`` (after a ReLU): zero-filling is then exact and cheaper.
+    """``masked_max`` for finite ``x >= 0`` (after a ReLU): zeroing the padding is then exact.
 
-    ``max`` (not ``amax``): its backward scatters to one index instead of splitting over ties.
+    Multiplying by the mask and ``amax`` is about 10x faster than ``masked_fill`` and
+    ``max(...).values`` on CPU. The gradient is the same: ``amax`` splits it over ties, but ties
+    below a positive maximum do not exist, and a tie at 0 passes only through ReLU's zero slope
+    or the mask.
     """
-    return x.masked_fill(~mask.unsqueeze(-1), 0.0).max(dim=-2).values
+    return (x * mask.unsqueeze(-1)).amax(dim=-2)
 
 
 def wrap_angle(a: Tensor) -> Tensor:
@@ -344,41 +347,104 @@ class VectorNetEncoder(nn.Module):
         return feats, mask
 
     # --- 2. tokens and transformer -------------------------------------------------------------
-    def forward(self, td: TensorDictBase) -> tuple[Tensor, Tensor]:
-        """Returns ``tokens [B, T, d]`` (token 0 = ego) and ``valid [B, T]`` (padded tokens False)."""
+    def _tokens(self, td: TensorDictBase, drop_padding: bool) -> tuple[Tensor, Tensor]:
+        """Input tokens ``[B, T, d]`` (type-embedded, normalised; padded ones zero) and ``valid``.
+
+        drop_padding: leave out the agents, polylines and points that are padded in every sample
+        of the batch. Their tokens are masked keys everywhere, so the valid tokens come out the
+        same; a single scene (collection, evaluation) has about a third fewer tokens.
+        """
         if td.batch_dims != 1:
             raise ValueError(
                 f"encoder expects a scene TensorDict with batch dims [B], got {td.batch_size}"
             )
         ego_pts, ego_mask = self._ego_points(td)
+        b, dev = td.batch_size[0], ego_pts.device
         tokens = [self.ego_subgraph(ego_pts, ego_mask).unsqueeze(1)]
-        types = [TOKEN_EGO]
-        valid = [torch.ones(td.batch_size[0], 1, dtype=torch.bool, device=ego_pts.device)]
+        types = [torch.full((1,), TOKEN_EGO, device=dev)]
+        valid = [torch.ones(b, 1, dtype=torch.bool, device=dev)]
         if self.agent_subgraph is not None:
             pts, mask, present = self._agent_points(td)
+            if drop_padding:
+                pts, mask, present = _drop_padded(pts, mask, present)
             tokens.append(self.agent_subgraph(pts, mask))
-            types += [TOKEN_AGENT] * pts.shape[1]
+            types.append(torch.full((pts.shape[1],), TOKEN_AGENT, device=dev))
             valid.append(present)
         if self.map_subgraph is not None:
             pts, mask = self._map_points(td)
+            if drop_padding:
+                pts, mask, _ = _drop_padded(pts, mask)
             tokens.append(self.map_subgraph(pts, mask))
-            types += [TOKEN_MAP] * pts.shape[1]
+            types.append(torch.full((pts.shape[1],), TOKEN_MAP, device=dev))
             valid.append(mask.any(dim=-1))
             pts, mask = self._route_points(td)
+            if drop_padding:
+                pts, mask = _drop_padded_points(pts, mask, point_dim=1)
             tokens.append(self.route_subgraph(pts, mask).unsqueeze(1))
-            types.append(TOKEN_ROUTE)
+            types.append(torch.full((1,), TOKEN_ROUTE, device=dev))
             valid.append(mask.any(dim=-1, keepdim=True))
         x = torch.cat(tokens, dim=1)
         valid_t = torch.cat(valid, dim=1)
-        type_ids = torch.tensor(types, device=x.device)
-        x = self.token_norm(x + self.type_embedding(type_ids))
-        x = torch.where(valid_t.unsqueeze(-1), x, torch.zeros_like(x))
-        x = self.transformer(x, src_key_padding_mask=~valid_t)
-        return x, valid_t
+        x = self.token_norm(x + self.type_embedding(torch.cat(types)))
+        return torch.where(valid_t.unsqueeze(-1), x, torch.zeros_like(x)), valid_t
+
+    def forward(self, td: TensorDictBase) -> tuple[Tensor, Tensor]:
+        """Returns ``tokens [B, T, d]`` (token 0 = ego) and ``valid [B, T]`` (padded tokens False).
+
+        T = 1 + N + M + 1 for the contract's N agent and M polyline slots, padded ones included.
+        """
+        x, valid = self._tokens(td, drop_padding=False)
+        return self.transformer(x, src_key_padding_mask=~valid), valid
 
     def encode_ego(self, td: TensorDictBase) -> Tensor:
-        """``z_e^ego [B, d_model]``: the ego token after the transformer."""
-        return self.forward(td)[0][:, 0]
+        """``z_e^ego [B, d_model]``: the ego token after the transformer, ``forward(td)[0][:, 0]``.
+
+        Computed more cheaply than the full forward, with the same value: padding is dropped
+        (``_tokens``), and the last layer updates only the ego token, the only one read after it.
+        """
+        x, valid = self._tokens(td, drop_padding=True)
+        pad = ~valid
+        *layers, last = self.transformer.layers
+        for layer in layers:
+            x = layer(x, src_key_padding_mask=pad)
+        ego = _ego_query_layer(last, x, pad)
+        norm = self.transformer.norm
+        return (ego if norm is None else norm(ego))[:, 0]
+
+
+def _drop_padded(
+    pts: Tensor, mask: Tensor, present: Tensor | None = None
+) -> tuple[Tensor, Tensor, Tensor | None]:
+    """Polylines ``pts [B, E, P, F]`` / ``mask [B, E, P]`` without the elements (dim 1) and points
+    (dim 2) that are padded in every sample; ``present [B, E]`` follows the elements."""
+    keep = mask.any(dim=-1).any(dim=0).nonzero().squeeze(-1)
+    if keep.numel() < mask.shape[1]:
+        pts, mask = pts.index_select(1, keep), mask.index_select(1, keep)
+        present = None if present is None else present.index_select(1, keep)
+    if mask.shape[1]:
+        pts, mask = _drop_padded_points(pts, mask, point_dim=2)
+    return pts, mask, present
+
+
+def _drop_padded_points(pts: Tensor, mask: Tensor, point_dim: int) -> tuple[Tensor, Tensor]:
+    """Without the points padded in every polyline of every sample (at least one point kept, so
+    that the max-pools stay defined)."""
+    used = mask.flatten(0, point_dim - 1).any(dim=0)
+    if bool(used.all()):
+        return pts, mask
+    keep = used.nonzero().squeeze(-1)
+    if keep.numel() == 0:
+        keep = keep.new_zeros(1)
+    return pts.index_select(point_dim, keep), mask.index_select(point_dim, keep)
+
+
+def _ego_query_layer(layer: nn.TransformerEncoderLayer, x: Tensor, pad: Tensor) -> Tensor:
+    """A pre-norm encoder layer's output for token 0 only (``[B, 1, d]``): ego queries, all keys."""
+    h = layer.norm1(x)
+    attn = layer.self_attn(h[:, :1], h, h, key_padding_mask=pad, need_weights=False)[0]
+    ego = x[:, :1] + layer.dropout1(attn)
+    ff = layer.linear2(layer.dropout(layer.activation(layer.linear1(layer.norm2(ego)))))
+    return ego + layer.dropout2(ff)
 
 
 __all__ = [

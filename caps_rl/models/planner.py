@@ -233,11 +233,11 @@ class Planner(nn.Module):
         out.update({f"tnt_{k}": v.detach().mean() for k, v in parts.items() if k != "total"})
         return out
 
-    @torch.no_grad()
+    @torch.inference_mode()
     def decode(self, td: TensorDictBase) -> TNTOutput:
         return self.decoder.decode(self.encoder.encode_ego(td), td)
 
-    @torch.no_grad()
+    @torch.inference_mode()
     def plan(self, td: TensorDictBase) -> Tensor:
         """The selected plan ``[B, 15, 4]`` (x, y, heading, speed; ego frame) after contingency masks."""
         return self.decode(td).plan
@@ -303,7 +303,7 @@ class PlannerPolicy(TensorDictModuleBase):
         self.in_keys = [prefix + (k,) if prefix else k for k in PLANNER_IN_KEYS]
         self.out_keys = [out_key]
 
-    @torch.no_grad()
+    @torch.inference_mode()
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         scene = tensordict if self.scene_key is None else tensordict.get(self.scene_key)
         batch = scene.batch_size

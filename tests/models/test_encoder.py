@@ -82,8 +82,21 @@ def test_shapes_and_ego_token(make_scene):
     assert tokens.shape == (4, 1 + 16 + 48 + 1, 32)
     assert valid[:, 0].all()
     assert torch.equal(valid[:, 1:17], td["agents_mask"])
-    assert torch.equal(enc.encode_ego(td), tokens[:, 0])
+    torch.testing.assert_close(enc.encode_ego(td), tokens[:, 0], atol=TOL, rtol=0)  # cheaper path
     assert torch.isfinite(tokens).all()
+
+
+@pytest.mark.parametrize("use_future", [False, True])
+def test_scene_alone_encodes_as_in_a_batch(make_scene, use_future):
+    """encode_ego drops what the whole batch pads: a lone scene drops more, with the same result."""
+    td = make_scene(5, seed=12)
+    td["agents_mask"][:, 9:] = False  # slots padded in every sample (dropped from the batch too)
+    td["map_mask"][:, 40:] = False
+    enc = small_encoder(use_future=use_future)
+    batch = enc.encode_ego(td)
+    alone = torch.cat([enc.encode_ego(td[i : i + 1]) for i in range(5)])
+    torch.testing.assert_close(alone, batch, atol=TOL, rtol=0)
+    torch.testing.assert_close(batch, enc(td)[0][:, 0], atol=TOL, rtol=0)
 
 
 @pytest.mark.parametrize("use_future", [False, True])

@@ -1,0 +1,31 @@
+"""Plain ``key=value`` command lines of the benchmark scripts (no Hydra: nothing to compose)."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+
+
+def parse_key_values(argv: Sequence[str], defaults: Mapping, minimum: Mapping | None = None) -> dict:
+    """``defaults`` updated from ``key=value`` arguments; a value takes its default's type.
+
+    minimum: lower bounds of int keys. Bad input exits with a message naming the key and the value.
+    """
+    cfg = dict(defaults)
+    minimum = minimum or {}
+    for arg in argv:
+        key, sep, value = arg.partition("=")
+        if not sep or key not in defaults:
+            raise SystemExit(f"bad argument {arg!r}: use key=value with key in {sorted(defaults)}")
+        if isinstance(defaults[key], int):
+            try:
+                cfg[key] = int(value)
+            except ValueError:
+                raise SystemExit(f"{key} must be an int, got {value!r}") from None
+            if key in minimum and cfg[key] < minimum[key]:
+                raise SystemExit(f"{key} must be >= {minimum[key]}, got {value!r}")
+        else:
+            cfg[key] = value
+    return cfg
+
+
+__all__ = ["parse_key_values"]
