@@ -39,6 +39,11 @@ PLAN_DT = 0.2  # [s] plan waypoint spacing
 PLAN_STEPS = 15  # waypoints (t = 0.2 .. 3.0 s)
 PLAN_STRIDE = int(round(PLAN_DT / SIM_DT))
 PROJ_EVERY = 4  # forecasts are projected on the centrelines every 4 steps (0.4 s), then interpolated
+_PROJ_T = np.arange(0, N_SIM + 1, PROJ_EVERY)  # the projected steps
+_PROJ_LO = np.minimum(np.arange(N_SIM + 1) // PROJ_EVERY, len(_PROJ_T) - 1)  # every step: the one before
+_PROJ_HI = np.minimum(_PROJ_LO + 1, len(_PROJ_T) - 1)  # ... and after, with weights
+_PROJ_W_HI = (np.arange(N_SIM + 1) % PROJ_EVERY) / PROJ_EVERY
+_PROJ_W_LO = 1 - _PROJ_W_HI
 
 # -- proposals --------------------------------------------------------------------------------
 SPEED_FRACTIONS = (0.2, 0.4, 0.6, 0.8, 1.0)  # of the lane speed limit
@@ -49,6 +54,7 @@ KEEP_BLEND_TIME = 1.5  # [s] blend back to the current centreline
 BLEND_MIN = 8.0  # [m] shortest blend length
 BRANCH_DS = 1.0  # [m] sampling of branch centrelines
 BRANCH_LENGTH = 200.0  # [m] centreline length ahead of the ego
+_STATIONS = BRANCH_DS * np.arange(int(round(BRANCH_LENGTH / BRANCH_DS)) + 1)  # [m] centreline samples [K]
 SEQ_BACK = 60.0  # [m] cached lane sequences start this far before their first lane (straight)
 PROJ_STRIDE = 4  # project on every 4th centreline sample (4 m), then refine on its tangent
 CORRIDOR_MARGIN = 0.3  # [m] lateral margin of the IDM corridor (beyond the two half widths)
@@ -134,6 +140,7 @@ class _NetworkCache:
         self.points: dict = {}  # lane_index -> [n, 2] samples along the centreline
         self.successors: dict = {}  # (lane_index, next_road) -> [lane ids]
         self.costs: dict = {}  # route roads -> per-road arrays of lane changes still needed
+        self.paths: dict = {}  # lane sequence -> its polyline from the first lane's start (lane_path)
 
     def lane_points(self, index) -> np.ndarray:
         pts = self.points.get(index)
@@ -146,6 +153,32 @@ class _NetworkCache:
             pts = np.array([lane.position(si, 0.0) for si in _lane_s_samples(lane, n)])
             self.points[index] = pts
         return pts
+
+    def lane_path(self, lanes: tuple) -> dict:
+        """A lane sequence's polyline from its first lane's start, for ``_agent_path`` (cached).
+
+        The raw points (the first lane's samples at ``stations``, then ``_sequence_tail``), the
+        deduplicated polyline (x, y) with per-segment lengths and headings, and each raw point's
+        index in it (``index``, -1 where dropped as a near-duplicate, as ``_sequence_points`` does).
+        """
+        path = self.paths.get(lanes)
+        if path is None:
+            first = self.network.get_lane(lanes[0])
+            pts0 = self.lane_points(lanes[0])
+            raw = np.vstack([pts0, *_sequence_tail(self, lanes, pts0[-1])])
+            keep = np.concatenate([[True], np.linalg.norm(np.diff(raw, axis=0), axis=1) > 1e-6])
+            pts = raw[keep]
+            path = dict(
+                stations=_lane_s_samples(first, len(pts0)),
+                index=np.where(keep, np.cumsum(keep) - 1, -1),
+                x=pts[:, 0].copy(),
+                y=pts[:, 1].copy(),
+                seg=np.linalg.norm(np.diff(pts, axis=0), axis=1),
+                seg_h=_seg_headings(pts),
+                end_dir=_end_dir(pts[-1], pts[-2]) if len(pts) >= 2 else None,
+            )
+            self.paths[lanes] = path
+        return path
 
     def lane_successors(self, index, next_road, strict: bool = True) -> list[int]:
         """Lanes of ``next_road`` continuing lane ``index``: its end meets their start, closest both ways.
@@ -224,18 +257,18 @@ def _cache_for(network) -> _NetworkCache:
     return cache
 
 
-def _sequence_points(cache: _NetworkCache, lanes: list, s0: float) -> np.ndarray:
-    """World points along a lane sequence from station ``s0`` on the first lane (chords over gaps)."""
+def _sequence_start(lane, s0: float) -> np.ndarray:
+    """World point at station ``s0`` of a sequence's first lane (on its backward extension if < 0)."""
+    if s0 < 0:
+        h = lane.heading_at(0.0)
+        return lane.position(0.0, 0.0) + s0 * np.array([np.cos(h), np.sin(h)])
+    return lane.position(min(s0, lane.length), 0.0)
+
+
+def _sequence_tail(cache: _NetworkCache, lanes, prev_end: np.ndarray) -> list[np.ndarray]:
+    """Point chunks of ``lanes[1:]``, each from where the previous chunk ended (chords over gaps)."""
     net = cache.network
-    first = net.get_lane(lanes[0])
-    pts0 = cache.lane_points(lanes[0])
-    if s0 < 0:  # before the lane start: start on its backward extension
-        h = first.heading_at(0.0)
-        start = first.position(0.0, 0.0) + s0 * np.array([np.cos(h), np.sin(h)])
-    else:
-        start = first.position(min(s0, first.length), 0.0)
-    chunks = [start[None], pts0[_lane_s_samples(first, len(pts0)) > s0]]
-    prev_end = chunks[-1][-1] if len(chunks[-1]) else start
+    chunks = []
     for index in lanes[1:]:
         lane = net.get_lane(index)
         pts = cache.lane_points(index)
@@ -245,7 +278,17 @@ def _sequence_points(cache: _NetworkCache, lanes: list, s0: float) -> np.ndarray
             pts = np.vstack([lane.position(s_start, 0.0)[None], pts[_lane_s_samples(lane, len(pts)) > s_start]])
         chunks.append(pts)
         prev_end = pts[-1]
-    pts = np.vstack(chunks)
+    return chunks
+
+
+def _sequence_points(cache: _NetworkCache, lanes: list, s0: float) -> np.ndarray:
+    """World points along a lane sequence from station ``s0`` on the first lane (chords over gaps)."""
+    first = cache.network.get_lane(lanes[0])
+    pts0 = cache.lane_points(lanes[0])
+    start = _sequence_start(first, s0)
+    head = pts0[_lane_s_samples(first, len(pts0)) > s0]
+    tail = _sequence_tail(cache, lanes, head[-1] if len(head) else start)
+    pts = np.vstack([start[None], head, *tail])
     seg = np.linalg.norm(np.diff(pts, axis=0), axis=1)
     return pts[np.concatenate([[True], seg > 1e-6])]
 
@@ -254,16 +297,89 @@ def _arc(points: np.ndarray) -> np.ndarray:
     return np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(points, axis=0), axis=1))])
 
 
+def _end_dir(last: np.ndarray, before: np.ndarray) -> np.ndarray:
+    """Unit direction of a polyline's last segment (its straight extension)."""
+    d = last - before
+    return d / max(float(np.hypot(*d)), 1e-9)
+
+
+def _seg_headings(points: np.ndarray) -> np.ndarray:
+    """Heading [N-1] of each segment of a polyline."""
+    seg = np.diff(points, axis=0)
+    return np.arctan2(seg[:, 1], seg[:, 0])
+
+
+def _along_xy(x: np.ndarray, y: np.ndarray, arc: np.ndarray, end_dir: np.ndarray, s) -> np.ndarray:
+    """xy [N,2] at arc lengths ``s`` on the polyline (x, y), extended straight along ``end_dir``."""
+    xy = np.empty((len(s), 2))
+    xy[:, 0] = np.interp(s, arc, x)
+    xy[:, 1] = np.interp(s, arc, y)
+    xy += np.maximum(s - arc[-1], 0.0)[:, None] * end_dir
+    return xy
+
+
+def _seg_value(values: np.ndarray, arc: np.ndarray, s: np.ndarray) -> np.ndarray:
+    """Per-segment ``values`` of the segments holding arc lengths ``s`` (the first one before the
+    start, the last one past the end): ``values[clip(searchsorted(arc, s, "right") - 1, 0, n - 1)]``."""
+    return values[np.searchsorted(arc[1:-1], s, side="right")]
+
+
 def _along(points: np.ndarray, arc: np.ndarray, s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """xy [N,2] and heading [N] at arc lengths ``s`` on a polyline, extended straight past its end."""
-    d = points[-1] - points[-2]
-    d = d / max(float(np.hypot(*d)), 1e-9)
-    over = np.maximum(s - arc[-1], 0.0)
-    xy = np.stack([np.interp(s, arc, points[:, 0]) + over * d[0], np.interp(s, arc, points[:, 1]) + over * d[1]], -1)
-    seg = np.diff(points, axis=0)
-    seg_h = np.arctan2(seg[:, 1], seg[:, 0])
-    idx = np.clip(np.searchsorted(arc, s, side="right") - 1, 0, len(seg_h) - 1)
-    return xy, seg_h[idx]
+    xy = _along_xy(points[:, 0], points[:, 1], arc, _end_dir(points[-1], points[-2]), s)
+    return xy, _seg_value(_seg_headings(points), arc, s)
+
+
+def _agent_path(cache: _NetworkCache, lanes: tuple, s0: float, s: np.ndarray):
+    """``_along(pts, _arc(pts), s)`` for ``pts = _sequence_points(cache, lanes, s0)``, or None when
+    ``pts`` has fewer than 2 points.
+
+    Slices the lane sequence's cached polyline (``_NetworkCache.lane_path``) at ``s0`` instead of
+    rebuilding it: the same points, segment lengths and headings, so the same result bit for bit.
+    Rebuilds where the slice's first point is one ``_sequence_points`` would drop.
+    """
+    path = cache.lane_path(lanes)
+    j = int(np.searchsorted(path["stations"], s0, side="right"))  # first raw point beyond s0
+    m = int(path["index"][j]) if j < len(path["index"]) else -1  # ... in the deduplicated polyline
+    if m >= 0:
+        x, y = path["x"], path["y"]
+        start = _sequence_start(cache.network.get_lane(lanes[0]), s0)
+        dx, dy = x[m] - start[0], y[m] - start[1]
+        seg0 = np.sqrt(dx * dx + dy * dy)
+        if seg0 > 1e-6:
+            arc = np.concatenate(([0.0, seg0], path["seg"][m:])).cumsum()
+            end_dir = path["end_dir"] if len(x) - m >= 2 else _end_dir(np.array([x[m], y[m]]), start)
+            x, y = np.concatenate(([start[0]], x[m:])), np.concatenate(([start[1]], y[m:]))
+            seg_h = np.concatenate(([np.arctan2(dy, dx)], path["seg_h"][m:]))
+            return _along_xy(x, y, arc, end_dir, s), _seg_value(seg_h, arc, s)
+    pts = _sequence_points(cache, lanes, s0)
+    if len(pts) < 2:
+        return None
+    return _along(pts, _arc(pts), s)
+
+
+def _gradient(f: np.ndarray, dx: float = 1.0) -> np.ndarray:
+    """``np.gradient(f, dx, axis=1)`` (uniform spacing, first-order edges), without its overhead."""
+    out = np.empty_like(f)
+    out[:, 1:-1] = (f[:, 2:] - f[:, :-2]) / (2.0 * dx)
+    out[:, 0] = (f[:, 1] - f[:, 0]) / dx
+    out[:, -1] = (f[:, -1] - f[:, -2]) / dx
+    return out
+
+
+def _unwrap(h: np.ndarray) -> np.ndarray:
+    """``np.unwrap(h, axis=1)``, short-cut where no step needs a correction (most centrelines)."""
+    if not (np.abs(np.diff(h, axis=1)) < np.pi).all():
+        return np.unwrap(h, axis=1)
+    out = h.copy()
+    out[:, 1:] += 0.0  # unwrap adds its (zero) corrections there, which turns -0.0 into 0.0
+    return out
+
+
+def _circular_mean3(x: np.ndarray) -> np.ndarray:
+    """``(x + roll(x, 1) + roll(x, -1)) / 3`` along axis 1, in that order of additions."""
+    padded = np.concatenate([x[:, -1:], x, x[:, :1]], axis=1)
+    return (x + padded[:, :-2] + padded[:, 2:]) / 3.0
 
 
 def _boxes_overlap(dx, dy, h1, h2, l1, w1, l2, w2) -> np.ndarray:
@@ -279,6 +395,73 @@ def _boxes_overlap(dx, dy, h1, h2, l1, w1, l2, w2) -> np.ndarray:
     sep |= np.abs(dx * c2 + dy * s2) > l2 + l1 * cd + w1 * sd
     sep |= np.abs(-dx * s2 + dy * c2) > w2 + l1 * sd + w1 * cd
     return ~sep
+
+
+def _idm_rollout(v0: float, wall, a_hi, path_d, inv_v_des, agents=None):
+    """Every proposal driven N_SIM steps of SIM_DT with IDM (ACC variant) behind its leader.
+
+    wall [P]: station of a standing obstacle (dead end, yield line); a_hi [P]: acceleration cap;
+    path_d, inv_v_des [P, K]: lateral offset of the path and 1 / desired speed at each station
+    (BRANCH_DS apart); agents: None or the forecasts along each proposal [P, A, T + 1]: station,
+    station of the rear bumper less half the ego, lateral offset, corridor half width (< 0 where
+    never a leader) and speed along the path.
+    Returns station, speed [P, T + 1], acceleration, gap to the leader (or wall), closing speed [P, T].
+    """
+    n_p, n_k = path_d.shape
+    n_a = 0 if agents is None else agents[0].shape[1]
+    # leader candidates, time-major [5, T + 1, P, 1 + A] (contiguous per step); column 0 is the
+    # wall: a standing leader, always ahead and overlapping (argmin takes the first of equal gaps,
+    # so a tie goes to the wall, as does "an agent only leads when it is closer than the wall")
+    cand = np.empty((5, N_SIM + 1, n_p, 1 + n_a))
+    for c, wall_value in zip(cand, (np.inf, wall, 0.0, np.inf, 0.0), strict=True):
+        c[..., 0] = wall_value
+    if agents is not None:
+        for c, x in zip(cand, agents, strict=True):
+            c[..., 1:] = x.transpose(2, 0, 1)
+    cand_s, cand_gap, cand_lat, cand_half, cand_vs = cand
+    no_gap = np.full((n_p, 1 + n_a), np.inf)
+    row_a = np.arange(n_p) * (1 + n_a)  # row offsets into a flattened [P, 1 + A] step
+    table = np.stack([path_d, inv_v_des], axis=-1).reshape(-1, 2)  # [P*K, 2]: one gather a step
+    row_k = np.arange(n_p) * n_k
+    # the model's constants as [P] vectors: numpy takes array operands faster than Python scalars
+    consts = np.array([
+        0.0, 1.0, 0.1, A_MAX, -B_COMFORT, IDM_S0, IDM_HEADWAY, 1.0 / (2.0 * np.sqrt(A_MAX * B_COMFORT)),
+        -0.5, B_COMFORT, 1 / B_COMFORT, -1.0 / SIM_DT, -B_MAX, SIM_DT, 0.5 * SIM_DT,
+    ])
+    (zero, one, gap_min, a_max, free_min, jam, headway, inv_2sab,
+     cah, b_comf, inv_b_comf, stop, b_max, dt, half_dt) = np.repeat(consts[:, None], n_p, axis=1)
+    s_e = np.zeros((N_SIM + 1, n_p))
+    v_e = np.zeros((N_SIM + 1, n_p))
+    v_e[0] = v0
+    a_e, gap_t, dv_t = (np.empty((N_SIM, n_p)) for _ in range(3))
+    for t in range(N_SIM):
+        s, v = s_e[t], v_e[t]
+        ki = np.minimum((s * (1.0 / BRANCH_DS)).astype(np.intp), n_k - 1)
+        d_now, inv_vdes = table.take(ki + row_k, axis=0).T
+        # leader: nearest candidate ahead overlapping the ego's current lateral offset
+        sc = s[:, None]
+        ahead = cand_s[t] > sc
+        ahead &= np.abs(cand_lat[t] - d_now[:, None]) < cand_half[t]
+        g = np.where(ahead, cand_gap[t] - sc, no_gap)
+        ia = g.argmin(axis=1) + row_a
+        gap = g.take(ia)
+        dv = np.subtract(v, cand_vs[t].take(ia), out=dv_t[t])
+        gap_t[t] = gap
+        inv_gap = one / np.maximum(gap, gap_min)  # 0 on a free road
+        # IDM: free-road term (capped braking above the desired speed) + interaction
+        r2 = v * inv_vdes
+        r2 *= r2
+        free = np.maximum(a_max - a_max * r2 * r2, free_min)  # IDM_DELTA = 4
+        s_star = jam + np.maximum(v * (headway + dv * inv_2sab), zero)
+        a_idm = free - a_max * (s_star * inv_gap) ** 2
+        # ACC model (Kesting et al. 2010, coolness 1): no over-braking where the constant-
+        # acceleration heuristic (leader at constant speed) finds the situation uncritical
+        a_cah = np.maximum(dv, zero) ** 2 * (cah * inv_gap)
+        acc = np.where(a_idm >= a_cah, a_idm, a_cah + b_comf * np.tanh((a_idm - a_cah) * inv_b_comf))
+        acc = np.maximum(np.minimum(acc, a_hi), np.maximum(v * stop, b_max), out=a_e[t])  # never reverse
+        v_next = np.add(v, acc * dt, out=v_e[t + 1])
+        np.add(s, (v + v_next) * half_dt, out=s_e[t + 1])
+    return s_e.T, v_e.T, a_e.T, gap_t.T, dv_t.T
 
 
 # ---------------------------------------------------------------------------------------------
@@ -380,7 +563,8 @@ class Expert:
             all_ends[i] for i, li in enumerate(lanes[:-1])
             if len(net.graph.get(li[1], {})) > 1 or n_in.get(li[1], 0) > 1
         ]
-        seq = dict(pts=pts, arc=arc, s_first=s_first, arc_first=arc_first, ends=np.array(all_ends),
+        seq = dict(pts=pts, x=pts[:, 0].copy(), y=pts[:, 1].copy(), end_dir=_end_dir(pts[-1], pts[-2]),
+                   arc=arc, s_first=s_first, arc_first=arc_first, ends=np.array(all_ends),
                    limits=limits, dead=dead, lanes={tuple(li) for li in lanes}, junctions=np.array(junctions),
                    lane_list=[tuple(li) for li in lanes])
         cache.points[key] = seq
@@ -394,8 +578,8 @@ class Expert:
             a0 = float(np.interp(s0, s_first, arc_first)) if s0 >= 0 else arc_first[0] + s0
         else:
             a0 = arc_first[-1] + (s0 - s_first[-1])
-        s = a0 + BRANCH_DS * np.arange(int(round(BRANCH_LENGTH / BRANCH_DS)) + 1)
-        xy, _ = _along(seq["pts"], seq["arc"], s)
+        s = a0 + _STATIONS
+        xy = _along_xy(seq["x"], seq["y"], seq["arc"], seq["end_dir"], s)
         which = np.minimum(np.searchsorted(seq["ends"], s), len(seq["limits"]) - 1)
         dead = float(seq["arc"][-1] - a0) if seq["dead"] else np.inf
         self._a0 = a0
@@ -479,6 +663,12 @@ class Expert:
         s_ego = ego_lane_obj.local_coordinates(ego.position)[0]
         ego_priority = getattr(ego_lane_obj, "priority", 0)
         through = through or {}
+        decay = np.exp(-times / LANE_TAU)  # lateral offset back to (or into) the lane centre
+        lat = np.zeros((n_a, n_t))
+        drifts = np.zeros(n_a, bool)  # moving agents (their heading drifts back to the lane centre)
+        straight = np.zeros(n_a, bool)  # ... on a straight lane: positioned after the loop, at once
+        station = np.empty((n_a, n_t))
+        frame = np.empty((n_a, 3, 2))  # straight lane: start, direction, lateral direction
         for a, o in enumerate(objs):
             v0 = max(float(o.speed), 0.0)
             action = getattr(o, "action", None)
@@ -492,9 +682,12 @@ class Expert:
             # another braking agent stops at the end of its lane at the latest (giving way at a
             # junction), more gently if it has room (IDM braking is often transient); an
             # accelerating agent keeps accelerating for a while; anybody else keeps its speed
-            leader = tuple(o.lane_index) == ego_lane and ego_lane_obj.local_coordinates(o.position)[0] > s_ego
             own = o.lane
-            room = own.length - own.local_coordinates(o.position)[0] - 0.5 * length[a]
+            own_s, own_lat = own.local_coordinates(o.position)
+            leader = tuple(o.lane_index) == ego_lane and (
+                own_s if own is ego_lane_obj else ego_lane_obj.local_coordinates(o.position)[0]
+            ) > s_ego
+            room = own.length - own_s - 0.5 * length[a]
             # (only agents without priority over the ego give way: highway-env lane priorities)
             gives_way = (
                 getattr(own, "priority", 0) <= ego_priority
@@ -531,12 +724,14 @@ class Expert:
                 lane = net.get_lane(index)
             except (KeyError, IndexError):
                 index, lane = o.lane_index, net.get_lane(o.lane_index)
-            s0, lat0 = lane.local_coordinates(o.position)
+            s0, lat0 = (own_s, own_lat) if lane is own else lane.local_coordinates(o.position)
             lane_sets[a].update((tuple(o.lane_index), tuple(index)))
-            lat = lat0 * np.exp(-times / LANE_TAU)  # back to (or into) the lane centre
+            lat[a] = lat0 * decay
+            drifts[a] = True
             if type(lane).__name__ == "StraightLane" and s0 + s_t[-1] <= lane.length + 5.0:  # fast path
-                pos = lane.start + np.outer(s0 + s_t, lane.direction) + np.outer(lat, lane.direction_lateral)
-                xy[a] = pos
+                straight[a] = True
+                station[a] = s0 + s_t
+                frame[a] = lane.start, lane.direction, lane.direction_lateral
                 heading[a] = lane.heading
             else:
                 lanes, need, cur = [index], s0 + s_t[-1] + 5.0 - lane.length, index
@@ -550,18 +745,24 @@ class Expert:
                     lanes.append(cur)
                     need -= net.get_lane(cur).length
                 lane_sets[a].update(tuple(li) for li in lanes)
-                pts = _sequence_points(cache, lanes, s0)
-                if len(pts) < 2:
+                path = _agent_path(cache, tuple(lanes), s0, s_t)
+                if path is None:
                     xy[a] = o.position
                     heading[a] = o.heading
+                    drifts[a] = False
                     continue
-                c_xy, h = _along(pts, _arc(pts), s_t)
-                xy[a, :, 0] = c_xy[:, 0] - np.sin(h) * lat
-                xy[a, :, 1] = c_xy[:, 1] + np.cos(h) * lat
+                c_xy, h = path
+                xy[a, :, 0] = c_xy[:, 0] - np.sin(h) * lat[a]
+                xy[a, :, 1] = c_xy[:, 1] + np.cos(h) * lat[a]
                 heading[a] = h
-            # heading while drifting back to the centre, and the true heading now
-            heading[a] += np.arctan2(-lat / LANE_TAU, np.maximum(speed[a], 1.0))
-            heading[a, 0] = o.heading
+        # straight lanes: start + station x direction + lateral offset x lateral direction
+        f = frame[straight, None]  # [M, 1, 3, 2]
+        xy[straight] = (
+            f[..., 0, :] + station[straight][..., None] * f[..., 1, :] + lat[straight][..., None] * f[..., 2, :]
+        )
+        # heading while drifting back to the centre, and the true heading now
+        heading[drifts] += np.arctan2(-lat[drifts] / LANE_TAU, np.maximum(speed[drifts], 1.0))
+        heading[:, 0] = [o.heading for o in objs]
         return objs, xy, heading, speed, length, width, lane_sets
 
     @staticmethod
@@ -631,11 +832,10 @@ class Expert:
             e0s.append(float(wrap_angle(h0 - lane.heading_at(s_l))))
         cent, limits, dead = np.stack(cent), np.stack(limits), np.array(dead)  # [L,K,2], [L,K], [L]
         n_k = cent.shape[1]
-        s_grid = BRANCH_DS * np.arange(n_k)
-        tang = np.gradient(cent, axis=1)
-        c_head = np.unwrap(np.arctan2(tang[..., 1], tang[..., 0]), axis=1)  # [L, K]
-        curv = np.gradient(c_head, axis=1) / BRANCH_DS
-        curv = (curv + np.roll(curv, 1, axis=1) + np.roll(curv, -1, axis=1)) / 3.0
+        s_grid = _STATIONS  # [K]
+        tang = _gradient(cent)
+        c_head = _unwrap(np.arctan2(tang[..., 1], tang[..., 0]))  # [L, K]
+        curv = _circular_mean3(_gradient(c_head) / BRANCH_DS)
         # allowed speed from the limit and the curvature, previewed with a comfortable deceleration
         v_cap = np.minimum(limits, np.sqrt(A_LAT_MAX / np.maximum(np.abs(curv), 1e-4)))
         v2 = v_cap**2 + 2 * CURVE_DECEL * s_grid
@@ -647,14 +847,14 @@ class Expert:
         objs, a_xy, a_head, a_speed, a_len, a_wid, a_lanes = self._forecast(scenario, cache, times, through)
         n_a = len(objs)
         if n_a:
-            tp = np.arange(0, N_SIM + 1, PROJ_EVERY)
             coarse = cent[:, ::PROJ_STRIDE]  # [L, Kc, 2]
             n_c = coarse.shape[1]
-            pxy = a_xy[:, tp]  # [A, Tp, 2]
+            pxy = a_xy[:, _PROJ_T]  # [A, Tp, 2]
             # nearest coarse sample: |p - c|^2 = |p|^2 - 2 p.c + |c|^2, one matrix product
             flat_c = coarse.reshape(-1, 2)
-            d2 = (flat_c**2).sum(-1) - 2.0 * pxy.reshape(-1, 2) @ flat_c.T  # [A*Tp, L*Kc] (+|p|^2)
-            kc = d2.reshape(n_a, len(tp), n_l, n_c).argmin(axis=-1).transpose(2, 0, 1)  # [L, A, Tp]
+            d2 = 2.0 * pxy.reshape(-1, 2) @ flat_c.T
+            d2 = np.subtract((flat_c**2).sum(-1), d2, out=d2)  # [A*Tp, L*Kc] (+|p|^2)
+            kc = d2.reshape(n_a, len(_PROJ_T), n_l, n_c).argmin(axis=-1).transpose(2, 0, 1)  # [L, A, Tp]
             kf = np.minimum(kc * PROJ_STRIDE, n_k - 1)
             li_idx = np.arange(n_l)[:, None, None]
             hb = c_head[li_idx, kf]
@@ -663,23 +863,19 @@ class Expert:
             sp = BRANCH_DS * kf + rel[..., 0] * cos_b + rel[..., 1] * sin_b
             lp = -rel[..., 0] * sin_b + rel[..., 1] * cos_b
             # linear interpolation in time to every simulation step
-            a_s = np.empty((n_l, n_a, N_SIM + 1))
-            a_lat = np.empty((n_l, n_a, N_SIM + 1))
-            w = (np.arange(N_SIM + 1) % PROJ_EVERY) / PROJ_EVERY
-            lo = np.minimum(np.arange(N_SIM + 1) // PROJ_EVERY, len(tp) - 1)
-            hi = np.minimum(lo + 1, len(tp) - 1)
-            a_s[:] = sp[..., lo] * (1 - w) + sp[..., hi] * w
-            a_lat[:] = lp[..., lo] * (1 - w) + lp[..., hi] * w
-            kr = np.clip(np.rint(a_s / BRANCH_DS).astype(np.intp), 0, n_k - 1)
+            a_s = sp[..., _PROJ_LO] * _PROJ_W_LO + sp[..., _PROJ_HI] * _PROJ_W_HI
+            a_lat = lp[..., _PROJ_LO] * _PROJ_W_LO + lp[..., _PROJ_HI] * _PROJ_W_HI
+            kr = np.minimum(np.maximum(np.rint(a_s / BRANCH_DS).astype(np.intp), 0), n_k - 1)
             phi = wrap_angle(a_head[None] - c_head[li_idx, kr])
-            cphi, sphi = np.abs(np.cos(phi)), np.abs(np.sin(phi))
+            cos_phi = np.cos(phi)
+            cphi, sphi = np.abs(cos_phi), np.abs(np.sin(phi))
             ext_s = 0.5 * (a_len[None, :, None] * cphi + a_wid[None, :, None] * sphi)
             ext_l = 0.5 * (a_len[None, :, None] * sphi + a_wid[None, :, None] * cphi)
-            a_vs = a_speed[None] * np.cos(phi)  # speed along the centreline
+            a_vs = a_speed[None] * cos_phi  # speed along the centreline
             # agents whose lanes join a target centreline's lanes merge into the ego's path (they
             # will follow or lead it); the others that move across it at an angle cross it
             ego_lanes = [self._sequence(scenario, cache, roads, costs, k, (*roads[k], j))["lanes"] for j in targets]
-            shares = np.array([[bool(el & al) for al in a_lanes] for el in ego_lanes])  # [L, A]
+            shares = np.array([[not el.isdisjoint(al) for al in a_lanes] for el in ego_lanes])  # [L, A]
             angled = (cphi < CROSSING_COS) & (a_speed[None] > STOPPED_SPEED)  # moving at an angle to the path
             crossing = angled & ~shares[:, :, None]
             # agents in the ego's lane (or one leading into it) now: their following is their business
@@ -691,20 +887,19 @@ class Expert:
             s_reach = v0 * HORIZON_S + 0.5 * A_MAX * HORIZON_S**2 + RELEVANT_AHEAD
             relevant = (np.abs(a_lat) < RELEVANT_LAT) & (a_s > -RELEVANT_BEHIND) & (a_s < s_reach)
             # an agent overlapping the ego now (a crash in progress) cannot be avoided: ignore it
-            d0_arr = np.array(d0s)[:, None].repeat(n_a, 1)
-            e0_arr = np.array(e0s)[:, None].repeat(n_a, 1)
             overlap_now = _boxes_overlap(
-                a_s[..., 0], a_lat[..., 0] - d0_arr, e0_arr, phi[..., 0],
+                a_s[..., 0], a_lat[..., 0] - np.array(d0s)[:, None], np.array(e0s)[:, None], phi[..., 0],
                 ego_len / 2, ego_wid / 2, a_len[None] / 2, a_wid[None] / 2,
             )  # [L, A]
             relevant &= ~overlap_now[:, :, None]
             # keep the agents that matter to some centreline (cheaper loops below)
             keep = np.flatnonzero(relevant.any(axis=(0, 2)))
-            a_s, a_lat, a_vs, ext_s, ext_l, relevant, crossing, kr, phi, angled = (
-                x[:, keep] for x in (a_s, a_lat, a_vs, ext_s, ext_l, relevant, crossing, kr, phi, angled)
-            )
-            a_speed, a_len, a_wid, in_ego_lane = a_speed[keep], a_len[keep], a_wid[keep], in_ego_lane[keep]
-            n_a = len(keep)
+            if len(keep) < n_a:
+                a_s, a_lat, a_vs, ext_s, ext_l, relevant, crossing, kr, phi, angled = (
+                    x[:, keep] for x in (a_s, a_lat, a_vs, ext_s, ext_l, relevant, crossing, kr, phi, angled)
+                )
+                a_speed, a_len, a_wid, in_ego_lane = a_speed[keep], a_len[keep], a_wid[keep], in_ego_lane[keep]
+                n_a = len(keep)
         # the ego's lane is blocked: a slow or static object ahead in it within reach
         cur_blocked = False
         yield_s = np.inf  # first station of the ego's lane that a crossing agent will occupy
@@ -715,8 +910,9 @@ class Expert:
             on_path = angled & relevant & (np.abs(a_lat) < ext_l + ego_wid / 2 + CORRIDOR_MARGIN)  # [L, A, T]
             il, ia_, it = np.nonzero(on_path)
             if il.size:
-                lo = np.clip(np.floor((a_s[il, ia_, it] - ext_s[il, ia_, it] - ego_len / 2) / BRANCH_DS), 0, n_k).astype(np.intp)
-                hi = np.clip(np.ceil((a_s[il, ia_, it] + ext_s[il, ia_, it] + ego_len / 2) / BRANCH_DS), 0, n_k).astype(np.intp)
+                lo = np.floor((a_s[il, ia_, it] - ext_s[il, ia_, it] - ego_len / 2) / BRANCH_DS)
+                hi = np.ceil((a_s[il, ia_, it] + ext_s[il, ia_, it] + ego_len / 2) / BRANCH_DS)
+                lo, hi = (np.minimum(np.maximum(x, 0), n_k).astype(np.intp) for x in (lo, hi))
                 marks = np.zeros((n_l, n_k + 1))
                 np.add.at(marks, (il, lo), 1.0)
                 np.add.at(marks, (il, hi), -1.0)
@@ -739,14 +935,15 @@ class Expert:
             for tb, evasive in blends:
                 length = max(BLEND_MIN, v0 * tb) * (1.0 if n_over <= 1 else DOUBLE_CHANGE_STRETCH)
                 u = np.minimum(s_grid / length, 1.0)
-                h00 = 2 * u**3 - 3 * u**2 + 1
-                h10 = u**3 - 2 * u**2 + u
+                u2, u3 = u**2, u**3
+                h00 = 2 * u3 - 3 * u2 + 1
+                h10 = u3 - 2 * u2 + u
                 branch_lane.append(li)
-                branch_d.append(d0s[li] * h00 + length * np.tan(np.clip(e0s[li], -0.5, 0.5)) * h10)
+                branch_d.append(d0s[li] * h00 + length * np.tan(min(max(e0s[li], -0.5), 0.5)) * h10)
                 branch_evasive.append(evasive)
         branch_lane = np.array(branch_lane)
         branch_d = np.stack(branch_d)  # [B, K]
-        branch_dd = np.gradient(branch_d, BRANCH_DS, axis=1)
+        branch_dd = _gradient(branch_d, BRANCH_DS)
         n_b = len(branch_lane)
 
         # 3. proposals: branch x speed fraction, + an emergency stop on the ego's lane branch
@@ -772,106 +969,56 @@ class Expert:
         if yield_s >= junction:
             y_wall = min(y_wall, junction - ego_len / 2 - JUNCTION_MARGIN)
         wall = np.where(p_yield, np.minimum(wall, y_wall), wall)
+        row_k = rows * n_k  # row offsets into the flattened [P, K] tables
         if n_a:
             P_s = a_s[p_lane]  # [P, A, T]
             P_lat = a_lat[p_lane]
             P_vs = a_vs[p_lane]
+            P_exts, P_extl = ext_s[p_lane], ext_l[p_lane]
+            P_rel, P_cross = relevant[p_lane], crossing[p_lane]
             # corridor half width; -1 where irrelevant, so the test fails
-            P_half = np.where(relevant[p_lane], ext_l[p_lane] + ego_wid / 2 + CORRIDOR_MARGIN, -1.0)
+            P_half = np.where(P_rel, P_extl + ego_wid / 2 + CORRIDOR_MARGIN, -1.0)
             # ... and only agents the ego still overlaps laterally when it reaches their station
-            d_there = pd[rows[:, None, None], kr[p_lane]]
+            d_there = pd.take(kr[p_lane] + row_k[:, None, None])
             P_half = np.where(np.abs(P_lat - d_there) < P_half, P_half, -1.0)
-        # time-major copies for the loop (contiguous per step)
-        if n_a:
-            T_s = np.ascontiguousarray(P_s.transpose(2, 0, 1))  # [T, P, A]
-            T_gap = np.ascontiguousarray((P_s - ext_s[p_lane] - ego_len / 2).transpose(2, 0, 1))
-            T_lat = np.ascontiguousarray(P_lat.transpose(2, 0, 1))
-            T_half = np.ascontiguousarray(P_half.transpose(2, 0, 1))
-            T_vs = np.ascontiguousarray(P_vs.transpose(2, 0, 1))
-        s_e = np.zeros((N_SIM + 1, n_p))
-        v_e = np.zeros((N_SIM + 1, n_p))
-        a_e = np.zeros((N_SIM, n_p))
-        gap_t = np.full((N_SIM, n_p), np.inf)
-        dv_t = np.zeros((N_SIM, n_p))
-        v_e[0] = v0
-        inv_sqrt_ab = 1.0 / (2.0 * np.sqrt(A_MAX * B_COMFORT))
         a_hi = np.where(p_emerg, -B_EMERGENCY, A_MAX)  # the emergency stop brakes at B_EMERGENCY
-        # per proposal and station: lateral offset of the path, 1 / desired speed (one gather a step)
-        tab = np.stack([pd, 1.0 / np.maximum(v_des_tab, 0.1)], axis=-1)  # [P, K, 2]
-        no_lead = np.zeros(n_p)
-        inf = np.inf
-        for t in range(N_SIM):
-            s, v = s_e[t], v_e[t]
-            ki = np.minimum((s * (1.0 / BRANCH_DS)).astype(np.intp), n_k - 1)
-            d_now, inv_vdes = tab[rows, ki].T
-            gap = wall - s
-            v_lead = no_lead
-            if n_a:
-                # leader: nearest forecast agent ahead overlapping the ego's current lateral offset
-                sc = s[:, None]
-                ahead = (T_s[t] > sc) & (np.abs(T_lat[t] - d_now[:, None]) < T_half[t])
-                g = np.where(ahead, T_gap[t] - sc, inf)
-                ia = g.argmin(axis=1)
-                ga = g[rows, ia]
-                closer = ga < gap
-                v_lead = np.where(closer, T_vs[t][rows, ia], 0.0)
-                gap = np.where(closer, ga, gap)
-            dv = v - v_lead
-            gap_t[t] = gap
-            dv_t[t] = dv
-            inv_gap = 1.0 / np.maximum(gap, 0.1)  # 0 on a free road
-            # IDM: free-road term (capped braking above the desired speed) + interaction
-            r2 = v * inv_vdes
-            r2 *= r2
-            free = np.maximum(A_MAX - A_MAX * r2 * r2, -B_COMFORT)  # IDM_DELTA = 4
-            s_star = IDM_S0 + np.maximum(v * (IDM_HEADWAY + dv * inv_sqrt_ab), 0.0)
-            a_idm = free - A_MAX * (s_star * inv_gap) ** 2
-            # ACC model (Kesting et al. 2010, coolness 1): no over-braking where the constant-
-            # acceleration heuristic (leader at constant speed) finds the situation uncritical
-            a_cah = np.maximum(dv, 0.0) ** 2 * (-0.5 * inv_gap)
-            acc = np.where(a_idm >= a_cah, a_idm, a_cah + B_COMFORT * np.tanh((a_idm - a_cah) * (1 / B_COMFORT)))
-            acc = np.maximum(np.minimum(acc, a_hi), np.maximum(v * (-1.0 / SIM_DT), -B_MAX))  # never reverse
-            a_e[t] = acc
-            v_next = v + acc * SIM_DT
-            v_e[t + 1] = v_next
-            s_e[t + 1] = s + (v + v_next) * (0.5 * SIM_DT)
-        s_e, v_e, a_e, gap_t, dv_t = s_e.T, v_e.T, a_e.T, gap_t.T, dv_t.T
+        agents = (P_s, P_s - P_exts - ego_len / 2, P_lat, P_half, P_vs) if n_a else None
+        s_e, v_e, a_e, gap_t, dv_t = _idm_rollout(v0, wall, a_hi, pd, 1.0 / np.maximum(v_des_tab, 0.1), agents)
 
         # 4. scoring
         ke = np.minimum(np.rint(s_e / BRANCH_DS).astype(np.intp), n_k - 1)  # [P, T]
-        d_e = np.take_along_axis(pd, ke, axis=1)
-        psi = np.arctan(np.take_along_axis(branch_dd[p_branch], ke, axis=1))
-        e_ext_s = 0.5 * (ego_len * np.abs(np.cos(psi)) + ego_wid * np.abs(np.sin(psi)))
-        e_ext_l = 0.5 * (ego_len * np.abs(np.sin(psi)) + ego_wid * np.abs(np.cos(psi)))
+        d_e = pd.take(ke + row_k[:, None])
+        psi = np.arctan(branch_dd.take(ke + (p_branch * n_k)[:, None]))
+        cos_psi, sin_psi = np.abs(np.cos(psi)), np.abs(np.sin(psi))
+        e_ext_s = 0.5 * (ego_len * cos_psi + ego_wid * sin_psi)
+        e_ext_l = 0.5 * (ego_len * sin_psi + ego_wid * cos_psi)
         collide_t = np.full(n_p, np.inf)
         if n_a:
-            P_phi = phi[p_lane]
-            P_exts, P_extl = ext_s[p_lane], ext_l[p_lane]
             ds_ = P_s - s_e[:, None, :]
             dl_ = P_lat - d_e[:, None, :]
+            abs_dl = np.abs(dl_)
+            reach_l = P_extl + e_ext_l[:, None, :]  # lateral distance of the footprints touching
             # footprints overlap: bounding boxes in the Frenet frame, then exact oriented boxes
-            cand = (np.abs(ds_) < P_exts + e_ext_s[:, None, :] + MARGIN_LON) & (
-                np.abs(dl_) < P_extl + e_ext_l[:, None, :] + MARGIN_LAT
-            )
-            cand &= relevant[p_lane]
-            hit = np.zeros_like(cand)
+            cand = (np.abs(ds_) < P_exts + e_ext_s[:, None, :] + MARGIN_LON) & (abs_dl < reach_l + MARGIN_LAT)
+            cand &= P_rel
+            fault = np.zeros_like(cand)  # [P, A, T]
             ip, ia, it = np.nonzero(cand)
             if ip.size:
+                hit = np.zeros_like(cand)
                 hit[ip, ia, it] = _boxes_overlap(
-                    ds_[ip, ia, it], dl_[ip, ia, it], psi[ip, it], P_phi[ip, ia, it],
+                    ds_[ip, ia, it], dl_[ip, ia, it], psi[ip, it], phi[p_lane[ip], ia, it],
                     ego_len / 2 + MARGIN_LON, ego_wid / 2 + MARGIN_LAT, a_len[ia] / 2, a_wid[ia] / 2,
                 )
-            # at fault unless hit from behind by an agent moving along the ego's path (crossing
-            # traffic always counts; cutting in front of traffic is judged below)
-            rear = (ds_ < -0.5 * ego_len) & ~crossing[p_lane]
-            # judged at first contact (a forecast agent drives on through the ego afterwards)
-            first_hit = np.argmax(hit, axis=2)[:, :, None]  # [P, A, 1]
-            rear_first = np.take_along_axis(rear, first_hit, axis=2)
-            fault = hit & ~rear_first  # [P, A, T]
+                # at fault unless hit from behind by an agent moving along the ego's path (crossing
+                # traffic always counts; cutting in front of traffic is judged below), judged at
+                # first contact (a forecast agent drives on through the ego afterwards)
+                first_hit = np.argmax(hit, axis=2).ravel() + (N_SIM + 1) * np.arange(n_p * n_a)  # flat
+                rear_first = (ds_.take(first_hit) < -0.5 * ego_len) & ~P_cross.take(first_hit)
+                fault = hit & ~rear_first.reshape(n_p, n_a, 1)
             any_t = fault.any(axis=1)  # [P, T]
             # crossing traffic also needs a time gap: the ego's footprint at t must be clear of
             # where a crossing agent is CROSS_AFTER_STEPS later and CROSS_BEFORE_STEPS earlier
-            cross = crossing[p_lane] & relevant[p_lane]
+            cross = P_cross & P_rel
             if cross.any():
                 t_idx = np.arange(N_SIM + 1)
                 moving = (v_e > STOPPED_SPEED)[:, None, :]
@@ -886,8 +1033,8 @@ class Expert:
                         fault = fault | buffered
             # a new follower (an agent not in the ego's lane now that the ego moves in front of:
             # lane change, merge) must not need to brake harder than B_FOLLOWER to stay behind
-            beside = np.abs(dl_) < P_extl + e_ext_l[:, None, :]
-            behind = beside & (ds_ < 0) & relevant[p_lane] & ~crossing[p_lane] & ~in_ego_lane[None, :, None]
+            beside = abs_dl < reach_l
+            behind = beside & (ds_ < 0) & P_rel & ~P_cross & ~in_ego_lane[None, :, None]
             if behind.any():
                 gap_f = np.maximum(-ds_ - P_exts - e_ext_s[:, None, :], 0.1)
                 closing = np.maximum(P_vs - v_e[:, None, :], 0.0)
@@ -938,7 +1085,8 @@ class Expert:
         if self._prev_target is not None and self._prev_target[:2] == roads[k]:
             bonus = np.where(target_ids == self._prev_target[2], HYSTERESIS_BONUS, 0.0)
         if self._prev_frac is not None:  # keep the speed class too (no go / stop dithering)
-            bonus = bonus + np.where(np.isclose(p_frac, self._prev_frac) & ~p_emerg, SPEED_HYSTERESIS_BONUS, 0.0)
+            same = np.abs(p_frac - self._prev_frac) <= 1e-8 + 1e-5 * abs(self._prev_frac)  # = np.isclose
+            bonus = bonus + np.where(same & ~p_emerg, SPEED_HYSTERESIS_BONUS, 0.0)
         score = (
             W_PROGRESS * prog_score
             + W_TTC * ttc_score
@@ -963,7 +1111,7 @@ class Expert:
         idx = np.arange(PLAN_STRIDE, n_plan + 1, PLAN_STRIDE)
         b, li = p_branch[best], branch_lane[p_branch[best]]
         kf_plan = s_e[best, idx] / BRANCH_DS
-        k0 = np.clip(np.floor(kf_plan).astype(np.intp), 0, n_k - 2)
+        k0 = np.minimum(np.maximum(np.floor(kf_plan).astype(np.intp), 0), n_k - 2)
         w = np.clip(kf_plan - k0, 0.0, 1.0)
         c_xy = cent[li, k0] * (1 - w)[:, None] + cent[li, k0 + 1] * w[:, None]
         ch = c_head[li, k0] * (1 - w) + c_head[li, k0 + 1] * w

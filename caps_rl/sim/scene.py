@@ -126,7 +126,17 @@ def to_ego_frame(xy: np.ndarray, origin: np.ndarray, heading: float) -> np.ndarr
     """World points [..., 2] -> ego frame (origin at `origin`, +x along `heading`, +y right)."""
     c, s = math.cos(heading), math.sin(heading)
     d = np.asarray(xy, dtype=np.float64) - np.asarray(origin, dtype=np.float64)
-    return np.stack([c * d[..., 0] + s * d[..., 1], -s * d[..., 0] + c * d[..., 1]], axis=-1)
+    out = np.empty(d.shape[:-1] + (2,))
+    out[..., 0] = c * d[..., 0] + s * d[..., 1]
+    out[..., 1] = -s * d[..., 0] + c * d[..., 1]
+    return out
+
+
+def _sq_dist(xy: np.ndarray, origin: np.ndarray) -> np.ndarray:
+    """Squared distances [...] of points [..., 2] to `origin`: ``((xy - origin) ** 2).sum(-1)``
+    term for term, without numpy's slow reduction over a length-2 axis."""
+    dx, dy = xy[..., 0] - origin[0], xy[..., 1] - origin[1]
+    return dx * dx + dy * dy
 
 
 def rotate_to_ego(vec: np.ndarray, heading: float) -> np.ndarray:
@@ -358,7 +368,7 @@ def select_agents(
     max_range: float = AGENT_RANGE_M,
 ) -> np.ndarray:
     """Indices of the (at most n_max) nearest present agents within max_range, nearest first."""
-    d = np.sqrt(((xy_now - ego_xy) ** 2).sum(-1))
+    d = np.sqrt(_sq_dist(xy_now, ego_xy))
     d = np.where(present & (d <= max_range), d, np.inf)
     k = min(n_max, len(d))
     idx = np.argsort(d, kind="stable")[:k]
@@ -430,13 +440,13 @@ def map_tensor(
     on_route and speed_limit are per lane [L] (aligned with segs.lane_index).
     """
     ego_xy = ego_pose[:2]
-    near = np.sqrt(((segs.seg_centre - ego_xy) ** 2).sum(-1)) - segs.seg_radius <= max_range
+    near = np.sqrt(_sq_dist(segs.seg_centre, ego_xy)) - segs.seg_radius <= max_range
     cand = np.flatnonzero(near)
     out = np.zeros((n_max, N_POINTS, MAP_FEATURES), dtype=np.float64)
     mask = np.zeros((n_max, N_POINTS), dtype=bool)
     if len(cand) == 0:
         return out, mask
-    d = np.sqrt(((segs.seg_xy[cand] - ego_xy) ** 2).sum(-1)).min(axis=1)
+    d = np.sqrt(_sq_dist(segs.seg_xy[cand], ego_xy).min(axis=1))  # (sqrt is monotonic)
     keep = d <= max_range
     cand, d = cand[keep], d[keep]
     sel = cand[np.argsort(d, kind="stable")[:n_max]]
@@ -472,7 +482,9 @@ def route_tensor(
     """
     s = s0 + ROUTE_SPACING_M * np.arange(ROUTE_POINTS)
     mask = s <= cum_s[-1] + 1e-6
-    xy = np.stack([np.interp(s, cum_s, polyline[:, 0]), np.interp(s, cum_s, polyline[:, 1])], -1)
+    xy = np.empty((ROUTE_POINTS, 2))
+    xy[:, 0] = np.interp(s, cum_s, polyline[:, 0])
+    xy[:, 1] = np.interp(s, cum_s, polyline[:, 1])
     xy = to_ego_frame(xy, ego_pose[:2], ego_pose[2])
     return np.where(mask[:, None], xy, 0.0), mask
 
@@ -566,10 +578,13 @@ def build_scene(
     s0 = float(progress()) if callable(progress) else project_on_polyline(poly, ego_pose[:2])
     route, route_mask = route_tensor(poly, cum, s0, ego_pose)
 
+    # float32 casts (the same rounding as torch's) and zeros in numpy: cheaper than torch's
+    # dispatch for arrays this small
+    f32 = np.float32
     if expert_plan is None:
-        plan = torch.zeros(FUTURE_STEPS, PLAN_FEATURES)
+        plan = torch.from_numpy(np.zeros((FUTURE_STEPS, PLAN_FEATURES), f32))
     else:
-        plan = torch.as_tensor(np.asarray(expert_plan), dtype=torch.float32)
+        plan = torch.from_numpy(np.asarray(expert_plan).astype(f32, copy=False))
         if plan.shape != (FUTURE_STEPS, PLAN_FEATURES):
             raise ValueError(
                 f"expert_plan must have shape {(FUTURE_STEPS, PLAN_FEATURES)}, got {tuple(plan.shape)}"
@@ -586,22 +601,23 @@ def build_scene(
     meta.setdefault("step", recorder.n_frames - 1)
     meta.setdefault("critical", False)
 
-    f32 = torch.float32
     return TensorDict(
         {
-            "ego_past": torch.from_numpy(ego_past).to(f32),
-            "ego_future": torch.zeros(FUTURE_STEPS, PLAN_FEATURES),
-            "ego_future_mask": torch.zeros(FUTURE_STEPS, dtype=torch.bool),
+            "ego_past": torch.from_numpy(ego_past.astype(f32)),
+            "ego_future": torch.from_numpy(np.zeros((FUTURE_STEPS, PLAN_FEATURES), f32)),
+            "ego_future_mask": torch.from_numpy(np.zeros(FUTURE_STEPS, bool)),
             "expert_plan": plan,
-            "agents_past": torch.from_numpy(agents_past).to(f32),
+            "agents_past": torch.from_numpy(agents_past.astype(f32)),
             "agents_past_mask": torch.from_numpy(agents_past_mask),
             "agents_mask": torch.from_numpy(agents_mask),
             "agents_id": torch.from_numpy(agents_id),
-            "agents_future": torch.zeros(N_AGENTS, FUTURE_STEPS, AGENT_FEATURES),
-            "agents_future_mask": torch.zeros(N_AGENTS, FUTURE_STEPS, dtype=torch.bool),
-            "map": torch.from_numpy(map_feat).to(f32),
+            "agents_future": torch.from_numpy(
+                np.zeros((N_AGENTS, FUTURE_STEPS, AGENT_FEATURES), f32)
+            ),
+            "agents_future_mask": torch.from_numpy(np.zeros((N_AGENTS, FUTURE_STEPS), bool)),
+            "map": torch.from_numpy(map_feat.astype(f32)),
             "map_mask": torch.from_numpy(map_mask),
-            "route": torch.from_numpy(route).to(f32),
+            "route": torch.from_numpy(route.astype(f32)),
             "route_mask": torch.from_numpy(route_mask),
             "meta": TensorDict(
                 {k: torch.tensor(meta[k], dtype=META_SHAPES[k][1]) for k in META_SHAPES},

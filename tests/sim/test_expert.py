@@ -223,3 +223,67 @@ def test_plan_is_deterministic():
     sc = Scenario(ScenarioSpec("merge", 1000002))
     a, b = Expert().plan(sc), Expert().plan(sc)
     np.testing.assert_array_equal(a, b)
+
+
+@pytest.mark.parametrize("family", ["roundabout", "merge", "exit", "intersection"])
+def test_cached_lane_paths_match_the_rebuilt_lane_sequences(family):
+    """An agent's path slices its lane sequence's cached polyline (_NetworkCache.lane_path): bit for
+    bit what rebuilding the sequence from the agent's station gives, on every lane of the network."""
+    from caps_rl.sim.expert import (
+        _agent_path,
+        _along,
+        _arc,
+        _cache_for,
+        _lane_s_samples,
+        _sequence_points,
+    )
+
+    net = Scenario(ScenarioSpec(family, 1000000)).road.network
+    cache = _cache_for(net)
+    s_t = np.linspace(0.0, 60.0, 41)
+    compared = 0
+    for index in [(f, t, i) for f, tos in net.graph.items() for t, lanes in tos.items() for i in range(len(lanes))]:
+        lanes, cur = [index], index
+        while len(lanes) < 4:  # the lanes an agent without a route follows (the straightest road)
+            nxt = Expert._agent_next_road(cache, cur, [])
+            succ = cache.lane_successors(cur, nxt, strict=False) if nxt is not None else []
+            if not succ:
+                break
+            cur = (*nxt, succ[0])
+            lanes.append(cur)
+        lane = net.get_lane(index)
+        stations = _lane_s_samples(lane, len(cache.lane_points(index)))
+        # before the lane, on it, exactly on and just before samples (a dropped first point), past it
+        for s0 in (-3.0, 0.0, *stations[:3], stations[1] - 1e-7, lane.length / 3, stations[-1], lane.length + 2.0):
+            got = _agent_path(cache, tuple(lanes), float(s0), s_t)
+            pts = _sequence_points(cache, lanes, float(s0))
+            if len(pts) < 2:
+                assert got is None
+                continue
+            xy, heading = _along(pts, _arc(pts), s_t)
+            np.testing.assert_array_equal(got[0], xy)
+            np.testing.assert_array_equal(got[1], heading)
+            compared += 1
+    assert compared > 50
+
+
+def test_array_helpers_match_the_numpy_functions_they_replace_bit_for_bit():
+    from caps_rl.sim.expert import _circular_mean3, _gradient, _seg_value, _unwrap
+
+    rng = np.random.default_rng(0)
+    f = np.cumsum(rng.normal(size=(3, 201, 2)), axis=1)
+    np.testing.assert_array_equal(_gradient(f), np.gradient(f, axis=1))
+    np.testing.assert_array_equal(_gradient(f[..., 0], 0.5), np.gradient(f[..., 0], 0.5, axis=1))
+    smooth = np.cumsum(rng.normal(scale=0.05, size=(3, 201)), axis=1)  # no wrap: the short cut
+    smooth[1, 5] = -0.0
+    wrapped = np.arctan2(f[..., 1], f[..., 0])  # steps across +-pi: numpy's unwrap
+    for h in (smooth, wrapped, (smooth + np.pi) % (2 * np.pi) - np.pi):
+        np.testing.assert_array_equal(_unwrap(h), np.unwrap(h, axis=1))
+        assert np.array_equal(np.signbit(_unwrap(h)), np.signbit(np.unwrap(h, axis=1)))
+    x = rng.normal(size=(3, 201))
+    np.testing.assert_array_equal(_circular_mean3(x), (x + np.roll(x, 1, axis=1) + np.roll(x, -1, axis=1)) / 3.0)
+    arc = np.concatenate([[0.0], np.cumsum(rng.uniform(0.5, 2.0, size=30))])
+    s = np.concatenate([[-1.0, 0.0, arc[-1], arc[-1] + 3.0], arc[1:-1], rng.uniform(0.0, arc[-1], size=50)])
+    values = rng.normal(size=len(arc) - 1)
+    want = values[np.clip(np.searchsorted(arc, s, side="right") - 1, 0, len(values) - 1)]
+    np.testing.assert_array_equal(_seg_value(values, arc, s), want)

@@ -388,3 +388,10 @@ def test_build_scene_speed(capsys):
     with capsys.disabled():
         print(f"\nbuild_scene: {ms:.2f} ms per call ({len(sc.others)} other road objects)")
     assert ms < 20.0
+
+
+def test_squared_distances_match_numpys_row_sums_bit_for_bit():
+    rng = np.random.default_rng(0)
+    xy = rng.normal(scale=100.0, size=(50, 20, 2))
+    origin = rng.normal(scale=100.0, size=2)
+    np.testing.assert_array_equal(scene._sq_dist(xy, origin), ((xy - origin) ** 2).sum(-1))
