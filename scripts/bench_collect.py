@@ -3,7 +3,8 @@
     python scripts/bench_collect.py [episodes=24] [model=run|full] [output=bench_collect.json]
 
 raw:     the simulator alone: Scenario.step x 2 per sample (one replan), driven by the Tracker on a
-         fixed plan (straight ahead at the start speed); no expert, no scene tensors, no TorchRL.
+         fixed plan (straight ahead at the start speed), as many samples per scenario as the
+         learner's collection gave; no expert, no scene tensors, no TorchRL.
 collect: `caps_rl.data.collect.EpisodeCollector` (DrivingEnv in TorchRL collector workers): scene
          tensors, the expert's label at every state, hindsight, episode assembly in this process;
          driver = the learned planner (beta 0) or the expert (beta 1); 1 and 2 worker processes,
@@ -60,7 +61,11 @@ def planner_config(model: str):
 
 
 def raw_rate(specs, lengths) -> tuple[int, float]:
-    """(samples, seconds) of the simulator alone, each episode cut at the collected length."""
+    """(samples, seconds) of the simulator alone, each episode as many replans as collected.
+
+    It steps on through a collision or off-road (the fixed plan does not turn): the same scenarios
+    for the same number of samples, not only their cheaper beginnings.
+    """
     from caps_rl.sim.control import Tracker, plan_to_world
     from caps_rl.sim.scenarios import Scenario
     from caps_rl.sim.scene import CONTROL_STEPS_PER_REPLAN, FUTURE_STEPS, REPLAN_DT
@@ -73,19 +78,14 @@ def raw_rate(specs, lengths) -> tuple[int, float]:
         v0 = float(sc.ego.speed)
         t = REPLAN_DT * np.arange(1, FUTURE_STEPS + 1)
         plan = np.stack([v0 * t, 0 * t, 0 * t, v0 + 0 * t], -1)
-        done = False
         for _ in range(length):
             ego = sc.ego
             plan_world = plan_to_world(plan, ego.position[0], ego.position[1], ego.heading)
             for _ in range(CONTROL_STEPS_PER_REPLAN):
                 ego = sc.ego
                 sc.step(*tracker.act(plan_world, ego.position[0], ego.position[1], ego.heading, ego.speed))
-                done = sc.status()["done"]
-                if done:
-                    break
+                sc.status()
             n += 1
-            if done:
-                break
     return n, time.perf_counter() - t0
 
 

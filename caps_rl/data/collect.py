@@ -145,9 +145,18 @@ class MixedPolicy(TensorDictModuleBase):
         return tensordict
 
 
+def one_math_thread() -> None:
+    """One math thread in this process: the workers are the parallelism. Otherwise torch and
+    numpy's OpenBLAS each start a thread per core in every worker, and they compete for the cores."""
+    from threadpoolctl import threadpool_limits
+
+    torch.set_num_threads(1)
+    threadpool_limits(1)  # BLAS and OpenMP pools loaded so far, for the life of the process
+
+
 def make_policy(planner_cfg: Any | None = None, weights: Any | None = None) -> MixedPolicy:
     """Policy factory of a worker (picklable through `functools.partial`)."""
-    torch.set_num_threads(1)
+    one_math_thread()
     return MixedPolicy(planner_cfg, weights)
 
 
@@ -269,7 +278,7 @@ class CollectEnv(DrivingEnv):
 
 def make_collect_env(jobs: Any, worker: int = 0, **env_kwargs: Any) -> CollectEnv:
     """Env factory of one worker (picklable through `functools.partial`)."""
-    torch.set_num_threads(1)
+    one_math_thread()
     return CollectEnv(jobs, worker=worker, **env_kwargs)
 
 
