@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import json
 import os
-import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -76,7 +75,6 @@ def test_scalars_need_a_group(tmp_path):
         lg.log_scalars(0, {"loss": 1.0})
 
 
-@pytest.mark.skipif(shutil.which(WANDB) is None and not os.path.exists(WANDB), reason="wandb CLI missing")
 def test_offline_run_reads_back_and_resumes(tmp_path, monkeypatch):
     monkeypatch.delenv("WANDB_MODE", raising=False)
     ckpt = tmp_path / "planner.pt"

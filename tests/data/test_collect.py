@@ -168,7 +168,7 @@ def test_assembler_drops_an_episode_whose_frames_were_lost():
 
 @pytest.mark.slow
 def test_ray_backend_collects_on_a_local_ray_instance():
-    pytest.importorskip("ray")
+    import ray  # noqa: F401  (the [ray] extra: `make test` installs it; missing ray fails here)
     specs = suite("train_mix", n_episodes=2, seed=0)
     cfg = CollectConfig(workers=2, backend="ray", progress=False, max_episode_s=1.0)
     try:

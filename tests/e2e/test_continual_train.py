@@ -251,7 +251,7 @@ def test_worker_failure_drops_and_counts_the_episode(tmp_path, mode):
 
 
 def test_ray_backend_on_a_local_instance(tmp_path):
-    pytest.importorskip("ray")
+    import ray  # noqa: F401  (the [ray] extra: `make test` installs it; missing ray fails here)
     run_dir = tmp_path / "run"
     res = run_script(run_dir, "rounds=1", "collect.backend=ray", "collect.workers=1",
                      "collect.episodes_per_round=1", "eval.every=0", "logger.mode=disabled")
