@@ -284,8 +284,11 @@ def evaluate_spec(
 def _init_worker() -> None:
     """One math thread per worker: the workers already use the cores (a learned planner's torch
     would otherwise start a thread per core in each of them)."""
-    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    from threadpoolctl import threadpool_limits
+
+    os.environ.setdefault("OMP_NUM_THREADS", "1")  # for pools not loaded yet
     os.environ.setdefault("MKL_NUM_THREADS", "1")
+    threadpool_limits(1)  # numpy's OpenBLAS, loaded before this ran, started a thread per core
     if "torch" in sys.modules:  # imported by the parent's __main__ before this ran
         sys.modules["torch"].set_num_threads(1)
 
