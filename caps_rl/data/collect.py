@@ -60,8 +60,10 @@ from tensordict.nn import TensorDictModuleBase
 from torchrl.collectors import MultiAsyncCollector
 from torchrl.data import Categorical, Unbounded
 
+from caps_rl.models.planner import PLANNER_IN_KEYS, Planner
 from caps_rl.sim.env import DrivingEnv
 from caps_rl.sim.scene import SCENE_KEYS, fill_hindsight
+from caps_rl.threads import one_math_thread
 
 DRAIN_EPISODE = -1  # meta.episode of the frames an idle worker produces (discarded)
 DRAIN_SLEEP_S = 0.05  # [s] an idle worker sleeps this long per frame instead of spinning
@@ -99,30 +101,26 @@ class MixedPolicy(TensorDictModuleBase):
         self.planner_cfg = planner_cfg
         self.weights = weights if weights is not None else {}
         self.version = 0
-        self.policy = None  # the Planner, built at the first learner frame
+        self.planner: Planner | None = None  # built at the first learner frame
         self.in_keys = ["expert_plan", EXPERT_KEY, VERSION_KEY, ("meta", "episode"), ("info", "error")]
         self.out_keys = ["action"]
 
-    def _planner(self, version: int):
-        from caps_rl.models.planner import Planner
-
+    def _planner(self, version: int) -> Planner:
         if self.planner_cfg is None:
             raise RuntimeError("a learner-driven episode reached a collector built without planner_cfg")
-        if self.policy is None:
-            self.policy = Planner(self.planner_cfg).eval()
+        if self.planner is None:
+            self.planner = Planner(self.planner_cfg).eval()
         if version != self.version:
             try:
                 state = self.weights[version]
             except KeyError as exc:
                 raise RuntimeError(f"planner weights version {version} not published") from exc
-            self.policy.load_state_dict(state)
+            self.planner.load_state_dict(state)
             self.version = version
-        return self.policy
+        return self.planner
 
     @torch.inference_mode()
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        from caps_rl.models.planner import PLANNER_IN_KEYS
-
         batch = tensordict.batch_size
         flat = tensordict.reshape(-1)
         action = flat.get("expert_plan").clone()
@@ -143,15 +141,6 @@ class MixedPolicy(TensorDictModuleBase):
                     action[idx] = self._planner(int(version)).plan(scene[idx]).to(action)
         tensordict.set("action", action.reshape(*batch, *action.shape[1:]))
         return tensordict
-
-
-def one_math_thread() -> None:
-    """One math thread in this process: the workers are the parallelism. Otherwise torch and
-    numpy's OpenBLAS each start a thread per core in every worker, and they compete for the cores."""
-    from threadpoolctl import threadpool_limits
-
-    torch.set_num_threads(1)
-    threadpool_limits(1)  # BLAS and OpenMP pools loaded so far, for the life of the process
 
 
 def make_policy(planner_cfg: Any | None = None, weights: Any | None = None) -> MixedPolicy:

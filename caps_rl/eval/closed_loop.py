@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import math
 import os
-import sys
 import traceback
 from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
@@ -22,6 +21,7 @@ import numpy as np
 
 from caps_rl.eval.metrics import DT, EpisodeLog, episode_metrics, error_row
 from caps_rl.eval.policies import Driver, make_driver, route_from
+from caps_rl.threads import one_math_thread
 
 TRAFFIC_RADIUS = 50.0  # [m] vehicles this close count as the ego's surrounding traffic (efficiency)
 LATERAL_MARGIN = 0.2  # [m] extra lateral clearance for "in the ego's path" (TTC)
@@ -281,18 +281,6 @@ def evaluate_spec(
     return row
 
 
-def _init_worker() -> None:
-    """One math thread per worker: the workers already use the cores (a learned planner's torch
-    would otherwise start a thread per core in each of them)."""
-    from threadpoolctl import threadpool_limits
-
-    os.environ.setdefault("OMP_NUM_THREADS", "1")  # for pools not loaded yet
-    os.environ.setdefault("MKL_NUM_THREADS", "1")
-    threadpool_limits(1)  # numpy's OpenBLAS, loaded before this ran, started a thread per core
-    if "torch" in sys.modules:  # imported by the parent's __main__ before this ran
-        sys.modules["torch"].set_num_threads(1)
-
-
 def run_suite(
     specs: Sequence,
     policy: str | Callable[..., Driver],
@@ -326,7 +314,7 @@ def run_suite(
         else:
             ctx = get_context("spawn")
             pool = ProcessPoolExecutor(
-                max_workers=min(workers, len(specs)), mp_context=ctx, initializer=_init_worker
+                max_workers=min(workers, len(specs)), mp_context=ctx, initializer=one_math_thread
             )
             try:
                 futures = {
