@@ -13,9 +13,9 @@ model:   run = the planner of `configs/continual_train.yaml` (what the README's 
          trains); full = the `caps_rl.config.ModelConfig` defaults (d_model 128, 3 layers). Its
          weights are untrained: only the cost matters here.
 
-The scenarios are the trainer's: `round_specs(0, r, 6)` for r = 0, 1, ... (train_mix). Use enough
-episodes that the two workers finish together: with 6, one worker idles while the other runs the
-longest episode, which measures the imbalance of the round, not the throughput.
+The scenarios are the default run's rounds: `round_specs(0, r, collect.episodes_per_round)` for
+r = 0, 1, ... Use enough episodes that the two workers finish together: with 6, one worker idles
+while the other runs the longest episode, which measures the round's imbalance, not throughput.
 Samples/s = samples / wall time. Goals (issue 5): collect >= 0.6 x raw, 2 workers >= 1.7 x 1.
 """
 
@@ -35,7 +35,7 @@ from caps_rl.cli import parse_key_values
 ROOT = Path(__file__).resolve().parents[1]
 DEFAULTS = {"episodes": 24, "model": "run", "output": ""}
 MODELS = ("run", "full")
-EPISODES_PER_ROUND = 6  # round_specs block size: the default run's collect.episodes_per_round
+RUN_CONFIG = ROOT / "configs" / "continual_train.yaml"  # the default run: its planner, its rounds
 
 
 def parse_args(argv: list[str]) -> dict:
@@ -45,16 +45,16 @@ def parse_args(argv: list[str]) -> dict:
     return cfg
 
 
-def planner_config(model: str):
-    """The PlannerConfig of `model` (see the module docstring)."""
+def planner_config(model: str, run_cfg):
+    """The PlannerConfig of `model` (see the module docstring); run_cfg: the default run's yaml."""
     from omegaconf import OmegaConf
 
     from caps_rl.config import to_config
     from caps_rl.models.planner import PlannerConfig
 
     if model == "run":
-        run = OmegaConf.load(ROOT / "configs" / "continual_train.yaml")
-        m = to_config({"model": OmegaConf.to_container(run.model, resolve=False) | {"vq": {}}}).model
+        model_cfg = OmegaConf.to_container(run_cfg.model, resolve=False) | {"vq": {}}
+        m = to_config({"model": model_cfg}).model
     else:
         m = to_config({}).model
     return PlannerConfig(encoder=replace(m.encoder, use_future=False), decoder=m.decoder)
@@ -105,15 +105,18 @@ def collect_rate(collector, specs, planner, beta: float, ids) -> tuple[int, floa
 
 
 def run(cfg: dict) -> dict:
+    from omegaconf import OmegaConf
+
     from caps_rl.data.collect import CollectConfig, EpisodeCollector
     from caps_rl.models.planner import Planner
     from caps_rl.train.trainer import round_specs
 
     n = cfg["episodes"]
-    rounds = -(-n // EPISODES_PER_ROUND)
-    specs = [s for r in range(rounds) for s in round_specs(0, r, EPISODES_PER_ROUND)][:n]
+    run_cfg = OmegaConf.load(RUN_CONFIG)
+    per_round = int(run_cfg.collect.episodes_per_round)  # the trainer's rounds of the mix
+    specs = [s for r in range(-(-n // per_round)) for s in round_specs(0, r, per_round)][:n]
     torch.manual_seed(0)
-    planner = Planner(planner_config(cfg["model"])).eval()
+    planner = Planner(planner_config(cfg["model"], run_cfg)).eval()
     ids = list(range(n))
     out: dict[str, tuple[int, float]] = {}
     learner_lengths: dict[int, int] = {}
