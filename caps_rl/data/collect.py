@@ -133,12 +133,8 @@ class MixedPolicy(TensorDictModuleBase):
             scene = flat.select(*PLANNER_IN_KEYS)  # only what the planner reads: no copy of the rest
             versions = flat.get(VERSION_KEY).reshape(-1)
             for version in torch.unique(versions[learner]).tolist():
-                rows = learner & (versions == version)
-                if bool(rows.all()):  # one env per worker: every frame, no gather
-                    action = self._planner(int(version)).plan(scene).to(action)
-                else:
-                    idx = rows.nonzero().squeeze(-1)
-                    action[idx] = self._planner(int(version)).plan(scene[idx]).to(action)
+                idx = (learner & (versions == version)).nonzero().squeeze(-1)
+                action[idx] = self._planner(int(version)).plan(scene[idx]).to(action)
         tensordict.set("action", action.reshape(*batch, *action.shape[1:]))
         return tensordict
 
