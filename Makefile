@@ -20,6 +20,7 @@ evaluate: $(STAMP)
 
 lint: $(STAMP)
 	$(PY) -m ruff check caps_rl scripts tests
+	$(PY) -m ruff format --check caps_rl scripts tests
 
 test: lint
 	$(PY) -m pytest $(ARGS); rc=$$?; \

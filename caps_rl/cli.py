@@ -5,7 +5,9 @@ from __future__ import annotations
 from collections.abc import Mapping, Sequence
 
 
-def parse_key_values(argv: Sequence[str], defaults: Mapping, minimum: Mapping | None = None) -> dict:
+def parse_key_values(
+    argv: Sequence[str], defaults: Mapping, minimum: Mapping | None = None
+) -> dict:
     """``defaults`` updated from ``key=value`` arguments; a value takes its default's type.
 
     minimum: lower bounds of int keys. Bad input exits with a message naming the key and the value.

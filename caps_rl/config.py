@@ -33,8 +33,13 @@ UNLABELLED_MODES = ("cluster", "max")
 LOGGER_MODES = ("offline", "online", "disabled")
 EVAL_SUITES = ("quick", "bench220")
 # W&B's own spellings of WANDB_MODE -> ours
-_WANDB_MODE_ALIASES = {"offline": "offline", "dryrun": "offline", "online": "online",
-                       "run": "online", "disabled": "disabled"}
+_WANDB_MODE_ALIASES = {
+    "offline": "offline",
+    "dryrun": "offline",
+    "online": "online",
+    "run": "online",
+    "disabled": "disabled",
+}
 CHECKPOINT_MARKER = "COMPLETE"  # file in a checkpoint dir written last: the round is complete
 
 
@@ -70,10 +75,16 @@ class CollectConfig:
 
     workers: int = 2  # collector worker processes (or Ray actors); 0 = in the trainer's process
     backend: str = "process"  # process | ray
-    ray_address: str | None = None  # null: start a local Ray instance; e.g. "auto", "ray://host:10001"
+    ray_address: str | None = (
+        None  # null: start a local Ray instance; e.g. "auto", "ray://host:10001"
+    )
     episodes_per_round: int = 6
-    max_worker_restarts: int = 4  # per round: collectors rebuilt after a worker process died, at most
-    max_episode_s: float | None = None  # cap on the scenarios' time limits [s] (smoke runs); null: theirs
+    max_worker_restarts: int = (
+        4  # per round: collectors rebuilt after a worker process died, at most
+    )
+    max_episode_s: float | None = (
+        None  # cap on the scenarios' time limits [s] (smoke runs); null: theirs
+    )
     beta: BetaConfig = field(default_factory=BetaConfig)
 
 
@@ -88,7 +99,9 @@ class BufferConfig:
 class SamplerConfig:
     """How stage II draws samples (``caps_rl.clustering.make_sampler``)."""
 
-    name: str = "caps"  # caps | caps_no_agents | caps_no_agents_map | uniform | endpoint | anchor | per
+    name: str = (
+        "caps"  # caps | caps_no_agents | caps_no_agents_map | uniform | endpoint | anchor | per
+    )
     num_clusters: int = 64  # K of the VQ codebook / k-means
     alpha: float = 1.0  # priority n_c ** -alpha (1 balanced, 0 uniform)
     beta: float = 0.0  # importance-weight exponent (0: no weights)
@@ -148,7 +161,9 @@ class EvalConfig:
     suite: str = "quick"
     limit: int | None = None  # first n scenarios of the suite (null: all 44 of quick)
     final: bool = False  # bench220 once after the last round
-    final_limit: int | None = None  # first n bench220 scenarios round-robin over families (null: all 220)
+    final_limit: int | None = (
+        None  # first n bench220 scenarios round-robin over families (null: all 220)
+    )
     workers: int = 2
     videos: int = 2  # failed episodes recorded as videos per evaluation (0: none)
 
@@ -173,10 +188,14 @@ class TrainConfig:
 
     rounds: int = 3
     run_dir: str = "runs/continual"
-    resume: bool | None = None  # null: resume when run_dir has a checkpoint; true: it must; false: it must not
+    resume: bool | None = (
+        None  # null: resume when run_dir has a checkpoint; true: it must; false: it must not
+    )
     seed: int = 0
     device: str = "cpu"
-    threads: int = 1  # torch intra-op threads of the trainer process (0: torch's default); 1 is fastest
+    threads: int = (
+        1  # torch intra-op threads of the trainer process (0: torch's default); 1 is fastest
+    )
     # on a shared 2-core machine (OpenMP threads spin-wait when the cores are oversubscribed)
     progress: bool = True  # tqdm bars per phase
     keep_checkpoints: int = 2  # complete round checkpoints kept on disk
@@ -226,15 +245,25 @@ def to_config(cfg: Any) -> TrainConfig:
             msg = str(exc)
             m = re.match(r"(EncoderConfig|DecoderConfig|VQConfig)\.(\w+)", msg)
             if m is not None:
-                part = {"EncoderConfig": "encoder", "DecoderConfig": "decoder", "VQConfig": "vq"}[m[1]]
+                part = {"EncoderConfig": "encoder", "DecoderConfig": "decoder", "VQConfig": "vq"}[
+                    m[1]
+                ]
                 raise ConfigError(f"model.{part}.{m[2]}", msg) from None
             raise ConfigError("model", msg) from None
     validate(obj)
     return obj
 
 
-def _number(key: str, value, lo: float | None = None, hi: float | None = None, *,
-            lo_open: bool = False, hi_open: bool = False, integer: bool = False) -> None:
+def _number(
+    key: str,
+    value,
+    lo: float | None = None,
+    hi: float | None = None,
+    *,
+    lo_open: bool = False,
+    hi_open: bool = False,
+    integer: bool = False,
+) -> None:
     kind = "an integer" if integer else "a number"
     ok_type = isinstance(value, int) if integer else isinstance(value, (int, float))
     if isinstance(value, bool) or not ok_type:
@@ -260,7 +289,9 @@ def logger_mode(cfg: LoggerConfig) -> str:
     if not env:
         return "offline"
     if env not in _WANDB_MODE_ALIASES:
-        raise ConfigError("logger.mode", f"WANDB_MODE={env!r} is not one of {', '.join(_WANDB_MODE_ALIASES)}")
+        raise ConfigError(
+            "logger.mode", f"WANDB_MODE={env!r} is not one of {', '.join(_WANDB_MODE_ALIASES)}"
+        )
     return _WANDB_MODE_ALIASES[env]
 
 
@@ -283,7 +314,9 @@ def validate(cfg: TrainConfig) -> None:
     if c.backend == "ray" and c.workers < 1:
         raise ConfigError("collect.workers", "collect.backend=ray needs collect.workers >= 1")
     if c.ray_address is not None and c.backend != "ray":
-        raise ConfigError("collect.ray_address", f"only applies to collect.backend=ray, not {c.backend!r}")
+        raise ConfigError(
+            "collect.ray_address", f"only applies to collect.backend=ray, not {c.backend!r}"
+        )
     _number("collect.episodes_per_round", c.episodes_per_round, 1, integer=True)
     _number("collect.max_worker_restarts", c.max_worker_restarts, 0, integer=True)
     if c.max_episode_s is not None:
@@ -303,7 +336,14 @@ def validate(cfg: TrainConfig) -> None:
     _number("sampler.alpha", s.alpha, 0.0)
     _number("sampler.beta", s.beta, 0.0, 1.0)
     _choice("sampler.weighting", s.weighting, WEIGHTINGS)
-    _number("sampler.effective_number_beta", s.effective_number_beta, 0.0, 1.0, lo_open=True, hi_open=True)
+    _number(
+        "sampler.effective_number_beta",
+        s.effective_number_beta,
+        0.0,
+        1.0,
+        lo_open=True,
+        hi_open=True,
+    )
     if isinstance(s.unlabelled_priority, str):
         _choice("sampler.unlabelled_priority", s.unlabelled_priority, UNLABELLED_MODES)
     else:
@@ -355,8 +395,11 @@ def latest_checkpoint(run_dir: str) -> str | None:
     root = os.path.join(run_dir, "checkpoints")
     if not os.path.isdir(root):
         return None
-    done = [d for d in os.listdir(root)
-            if d.startswith("round_") and os.path.isfile(os.path.join(root, d, CHECKPOINT_MARKER))]
+    done = [
+        d
+        for d in os.listdir(root)
+        if d.startswith("round_") and os.path.isfile(os.path.join(root, d, CHECKPOINT_MARKER))
+    ]
     if not done:
         return None
     return os.path.join(root, max(done, key=lambda d: int(d.split("_", 1)[1])))
@@ -367,12 +410,14 @@ def check_resume(cfg: TrainConfig) -> str | None:
     ckpt = latest_checkpoint(cfg.run_dir)
     if cfg.resume is True and ckpt is None:
         raise ConfigError(
-            "resume", f"resume=true but run_dir={cfg.run_dir!r} holds no complete checkpoint "
+            "resume",
+            f"resume=true but run_dir={cfg.run_dir!r} holds no complete checkpoint "
             "(checkpoints/round_*/" + CHECKPOINT_MARKER + ")",
         )
     if cfg.resume is False and ckpt is not None:
         raise ConfigError(
-            "resume", f"resume=false but run_dir={cfg.run_dir!r} already holds a run ({ckpt}); "
+            "resume",
+            f"resume=false but run_dir={cfg.run_dir!r} already holds a run ({ckpt}); "
             "use a new run_dir or resume=true",
         )
     return ckpt
@@ -387,8 +432,11 @@ def beta_at(cfg: BetaConfig, round_idx: int) -> float:
     if cfg.schedule == "linear":
         return float(max(cfg.min, 1.0 - round_idx / cfg.decay_rounds))
     if cfg.schedule == "exponential":
-        return float(max(cfg.min, cfg.decay ** round_idx))
-    raise ConfigError("collect.beta.schedule", f"unknown value {cfg.schedule!r}; valid: {', '.join(BETA_SCHEDULES)}")
+        return float(max(cfg.min, cfg.decay**round_idx))
+    raise ConfigError(
+        "collect.beta.schedule",
+        f"unknown value {cfg.schedule!r}; valid: {', '.join(BETA_SCHEDULES)}",
+    )
 
 
 def as_dict(cfg: TrainConfig) -> dict:
@@ -399,7 +447,23 @@ def as_dict(cfg: TrainConfig) -> dict:
 
 
 __all__ = [
-    "BetaConfig", "BufferConfig", "CollectConfig", "ConfigError", "EvalConfig", "LoggerConfig",
-    "ModelConfig", "SamplerConfig", "Stage1Params", "Stage2Params", "TrainConfig", "as_dict",
-    "beta_at", "check_resume", "latest_checkpoint", "logger_mode", "register", "to_config", "validate",
+    "BetaConfig",
+    "BufferConfig",
+    "CollectConfig",
+    "ConfigError",
+    "EvalConfig",
+    "LoggerConfig",
+    "ModelConfig",
+    "SamplerConfig",
+    "Stage1Params",
+    "Stage2Params",
+    "TrainConfig",
+    "as_dict",
+    "beta_at",
+    "check_resume",
+    "latest_checkpoint",
+    "logger_mode",
+    "register",
+    "to_config",
+    "validate",
 ]

@@ -35,13 +35,20 @@ EGO_LENGTH_M, EGO_WIDTH_M = 5.0, 2.0  # [m] highway-env Vehicle size
 # ----------------------------------------------------------------------------- bird's-eye images
 
 
-def _box(ax, x: float, y: float, cos_h: float, sin_h: float, length: float, width: float, **kw) -> None:
+def _box(
+    ax, x: float, y: float, cos_h: float, sin_h: float, length: float, width: float, **kw
+) -> None:
     from matplotlib.patches import Polygon
 
     dx, dy = np.array([cos_h, sin_h]), np.array([-sin_h, cos_h])
     hl, hw = length / 2.0, width / 2.0
     c = np.array([x, y])
-    corners = [c + hl * dx + hw * dy, c + hl * dx - hw * dy, c - hl * dx - hw * dy, c - hl * dx + hw * dy]
+    corners = [
+        c + hl * dx + hw * dy,
+        c + hl * dx - hw * dy,
+        c - hl * dx - hw * dy,
+        c - hl * dx + hw * dy,
+    ]
     ax.add_patch(Polygon(corners, closed=True, **kw))
 
 
@@ -68,7 +75,9 @@ def _draw_scene(ax, td, plan=None, title: str | None = None) -> None:
         for a in np.flatnonzero(amask):
             x, y, c, s, _v, length, width, _is_veh, is_static = agents[a, -1, :9]
             color = "tab:red" if is_static > 0.5 else "tab:blue"
-            _box(ax, x, y, c, s, max(length, 0.5), max(width, 0.5), color=color, alpha=0.8, zorder=3)
+            _box(
+                ax, x, y, c, s, max(length, 0.5), max(width, 0.5), color=color, alpha=0.8, zorder=3
+            )
     _box(ax, 0.0, 0.0, 1.0, 0.0, EGO_LENGTH_M, EGO_WIDTH_M, color="tab:green", zorder=4)
     expert = arr("expert_plan")
     if expert is not None:
@@ -77,7 +86,9 @@ def _draw_scene(ax, td, plan=None, title: str | None = None) -> None:
         p = np.asarray(plan.detach().cpu().numpy() if hasattr(plan, "detach") else plan)
         ax.plot(p[:, 0], p[:, 1], "--", color="black", lw=1.2, zorder=6)
     ax.set_xlim(-VIEW_BEHIND_M, VIEW_AHEAD_M)
-    ax.set_ylim(VIEW_SIDE_M, -VIEW_SIDE_M)  # +y is the driver's right: draw it downwards, as highway-env
+    ax.set_ylim(
+        VIEW_SIDE_M, -VIEW_SIDE_M
+    )  # +y is the driver's right: draw it downwards, as highway-env
     ax.set_aspect("equal")
     ax.set_xticks([])
     ax.set_yticks([])
@@ -85,8 +96,9 @@ def _draw_scene(ax, td, plan=None, title: str | None = None) -> None:
         ax.set_title(title, fontsize=6)
 
 
-def render_scenes(scenes: Sequence[Any], plans: Sequence[Any] | None = None,
-                  titles: Sequence[str] | None = None) -> np.ndarray:
+def render_scenes(
+    scenes: Sequence[Any], plans: Sequence[Any] | None = None, titles: Sequence[str] | None = None
+) -> np.ndarray:
     """Bird's-eye panels of scene TensorDicts side by side -> RGB uint8 ``[H, W, 3]``.
 
     Ego green at the origin heading right, vehicles blue, static objects red, map grey (route lanes
@@ -100,8 +112,12 @@ def render_scenes(scenes: Sequence[Any], plans: Sequence[Any] | None = None,
     axes = fig.subplots(1, n, squeeze=False)[0]
     for i, ax in enumerate(axes):
         if i < len(scenes):
-            _draw_scene(ax, scenes[i], plans[i] if plans is not None else None,
-                        titles[i] if titles is not None else None)
+            _draw_scene(
+                ax,
+                scenes[i],
+                plans[i] if plans is not None else None,
+                titles[i] if titles is not None else None,
+            )
         else:
             ax.axis("off")
     fig.tight_layout(pad=0.2)
@@ -113,7 +129,9 @@ def render_scenes(scenes: Sequence[Any], plans: Sequence[Any] | None = None,
 
 def render_scene(scene, plan=None, title: str | None = None) -> np.ndarray:
     """One scene TensorDict -> RGB uint8 image (see ``render_scenes``)."""
-    return render_scenes([scene], None if plan is None else [plan], None if title is None else [title])
+    return render_scenes(
+        [scene], None if plan is None else [plan], None if title is None else [title]
+    )
 
 
 # ----------------------------------------------------------------------------- the run logger
@@ -218,7 +236,11 @@ class RunLogger:
             return "disabled"
         if self.mode == "offline":
             return self.run_dir or ""
-        return "/".join(str(p) for p in self._run.path.split("/")) if isinstance(self._run.path, str) else str(self._run.path)
+        return (
+            "/".join(str(p) for p in self._run.path.split("/"))
+            if isinstance(self._run.path, str)
+            else str(self._run.path)
+        )
 
     # --- scalars ------------------------------------------------------------------------------------
     def log_scalars(self, round_idx: int, metrics: Mapping[str, Any]) -> dict[str, float]:
@@ -229,7 +251,9 @@ class RunLogger:
         out: dict[str, Any] = {}
         for key, value in metrics.items():
             if key.split("/", 1)[0] not in GROUPS or "/" not in key:
-                raise ValueError(f"metric {key!r} must start with one of {', '.join(g + '/' for g in GROUPS)}")
+                raise ValueError(
+                    f"metric {key!r} must start with one of {', '.join(g + '/' for g in GROUPS)}"
+                )
             v = _scalar(value)
             if v is not None:
                 out[key] = v
@@ -264,7 +288,10 @@ class RunLogger:
         payload["sampler/cluster_histogram"] = wandb.Histogram(
             np_histogram=(counts.astype(np.float64), np.arange(k + 1, dtype=np.float64) - 0.5)
         )
-        prob_table = wandb.Table(columns=["cluster", "probability"], data=[[int(i), float(p)] for i, p in zip(ids, probs, strict=True)])
+        prob_table = wandb.Table(
+            columns=["cluster", "probability"],
+            data=[[int(i), float(p)] for i, p in zip(ids, probs, strict=True)],
+        )
         payload["sampler/cluster_probability"] = wandb.plot.bar(
             prob_table, "cluster", "probability", title="per-cluster sampling probability"
         )
@@ -282,11 +309,16 @@ class RunLogger:
         self._run.log(payload)
 
     # --- evaluation ---------------------------------------------------------------------------------
-    def log_eval(self, round_idx: int, result: Mapping, prefix: str = "eval", videos: Sequence[str] = ()) -> None:
+    def log_eval(
+        self, round_idx: int, result: Mapping, prefix: str = "eval", videos: Sequence[str] = ()
+    ) -> None:
         """Suite result of ``caps_rl.eval.metrics.aggregate`` (``overall`` + ``families``): scalars
         ``eval/ds``, ``eval/sr``, ``eval/rc`` and per family, a per-family table, failure videos."""
         overall = result.get("overall", {})
-        scalars = {f"{prefix}/{k}": overall.get(k) for k in ("ds", "sr", "rc", "collisions", "offroad", "timeouts")}
+        scalars = {
+            f"{prefix}/{k}": overall.get(k)
+            for k in ("ds", "sr", "rc", "collisions", "offroad", "timeouts")
+        }
         for fam, summary in result.get("families", {}).items():
             for k in ("ds", "sr", "rc"):
                 scalars[f"{prefix}/{k}/{fam}"] = summary.get(k)
@@ -297,12 +329,19 @@ class RunLogger:
         import wandb
 
         cols = ["family", "n", "ds", "sr", "rc", "collisions", "offroad", "timeouts"]
-        rows = [[fam] + [s.get(c) for c in cols[1:]] for fam, s in result.get("families", {}).items()]
+        rows = [
+            [fam] + [s.get(c) for c in cols[1:]] for fam, s in result.get("families", {}).items()
+        ]
         rows.append(["overall"] + [overall.get(c) for c in cols[1:]])
-        payload: dict[str, Any] = {STEP_KEY: int(round_idx), f"{prefix}/families": wandb.Table(columns=cols, data=rows)}
+        payload: dict[str, Any] = {
+            STEP_KEY: int(round_idx),
+            f"{prefix}/families": wandb.Table(columns=cols, data=rows),
+        }
         for i, path in enumerate(videos):
             if path and os.path.isfile(path):
-                payload[f"{prefix}/failure_video_{i}"] = wandb.Video(path, caption=os.path.basename(path), format="gif")
+                payload[f"{prefix}/failure_video_{i}"] = wandb.Video(
+                    path, caption=os.path.basename(path), format="gif"
+                )
         self._run.log(payload)
 
     # --- checkpoints --------------------------------------------------------------------------------
@@ -316,7 +355,9 @@ class RunLogger:
             return
         import wandb
 
-        art = wandb.Artifact(f"checkpoint-{self.run_id}", type="model", metadata={"round": int(round_idx)})
+        art = wandb.Artifact(
+            f"checkpoint-{self.run_id}", type="model", metadata={"round": int(round_idx)}
+        )
         if os.path.isdir(path):
             for name in sorted(os.listdir(path)):
                 full = os.path.join(path, name)
@@ -340,7 +381,9 @@ class RunLogger:
             self._data_dir_set = False
 
 
-def make_logger(cfg, run_dir: str, config: Mapping | None = None, run_id: str | None = None) -> RunLogger:
+def make_logger(
+    cfg, run_dir: str, config: Mapping | None = None, run_id: str | None = None
+) -> RunLogger:
     """A ``RunLogger`` from a ``caps_rl.config.LoggerConfig`` (mode resolved against $WANDB_MODE)."""
     from caps_rl.config import logger_mode
 

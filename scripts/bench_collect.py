@@ -83,7 +83,11 @@ def raw_rate(specs, lengths) -> tuple[int, float]:
             plan_world = plan_to_world(plan, ego.position[0], ego.position[1], ego.heading)
             for _ in range(CONTROL_STEPS_PER_REPLAN):
                 ego = sc.ego
-                sc.step(*tracker.act(plan_world, ego.position[0], ego.position[1], ego.heading, ego.speed))
+                sc.step(
+                    *tracker.act(
+                        plan_world, ego.position[0], ego.position[1], ego.heading, ego.speed
+                    )
+                )
                 sc.status()
             n += 1
     return n, time.perf_counter() - t0
@@ -96,7 +100,9 @@ def collect_rate(collector, specs, planner, beta: float, ids) -> tuple[int, floa
     stats = CollectStats()
     lengths = {}
     t0 = time.perf_counter()
-    for result in collector.collect(specs, episode_ids=ids, beta=beta, planner=planner, stats=stats):
+    for result in collector.collect(
+        specs, episode_ids=ids, beta=beta, planner=planner, stats=stats
+    ):
         if result.samples is not None:
             lengths[result.episode] = result.steps
     if stats.dropped:
@@ -121,8 +127,12 @@ def run(cfg: dict) -> dict:
     out: dict[str, tuple[int, float]] = {}
     learner_lengths: dict[int, int] = {}
     for workers in (1, 2):
-        with EpisodeCollector(CollectConfig(workers=workers, progress=False), planner_cfg=planner.cfg) as col:
-            warm = list(range(10_000, 10_000 + workers))  # start the workers and build their planners
+        with EpisodeCollector(
+            CollectConfig(workers=workers, progress=False), planner_cfg=planner.cfg
+        ) as col:
+            warm = list(
+                range(10_000, 10_000 + workers)
+            )  # start the workers and build their planners
             collect_rate(col, specs[:workers], planner, 0.0, warm)
             samples, wall, learner_lengths = collect_rate(col, specs, planner, 0.0, ids)
             out[f"collect_learner_{workers}w"] = (samples, wall)
@@ -138,15 +148,23 @@ def run(cfg: dict) -> dict:
         "expert_2w_over_1w": rate["collect_expert_2w"] / rate["collect_expert_1w"],
     }
     params = sum(p.numel() for p in planner.parameters())
-    return {"episodes": n, "model": cfg["model"], "planner_params": params, "runs": out,
-            "samples_per_s": rate, "ratios": ratios}
+    return {
+        "episodes": n,
+        "model": cfg["model"],
+        "planner_params": params,
+        "runs": out,
+        "samples_per_s": rate,
+        "ratios": ratios,
+    }
 
 
 def main(argv: list[str]) -> None:
     torch.set_num_threads(1)
     cfg = parse_args(argv)
     res = run(cfg)
-    print(f"{res['episodes']} episodes, planner model={res['model']} ({res['planner_params']:,} parameters)")
+    print(
+        f"{res['episodes']} episodes, planner model={res['model']} ({res['planner_params']:,} parameters)"
+    )
     for key, (samples, wall) in res["runs"].items():
         print(f"{key:22s} {samples:6d} samples {wall:7.1f} s {samples / wall:7.1f} samples/s")
     for key, value in res["ratios"].items():

@@ -106,7 +106,9 @@ def main(argv: list[str]) -> int:
     )
     if cfg["output"]:
         with open(cfg["output"], "w") as f:
-            json.dump({"config": {**cfg, "families": cfg["families"]}, "results": rows}, f, indent=2)
+            json.dump(
+                {"config": {**cfg, "families": cfg["families"]}, "results": rows}, f, indent=2
+            )
     return 0
 
 

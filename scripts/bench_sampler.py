@@ -203,7 +203,10 @@ def _per_rss_probe(n: int) -> float | None:
 
     try:
         out = subprocess.run(
-            [sys.executable, "-c", _PROBE, str(n)], capture_output=True, text=True, timeout=600,
+            [sys.executable, "-c", _PROBE, str(n)],
+            capture_output=True,
+            text=True,
+            timeout=600,
             check=True,
         ).stdout.split()
         return int(out[-1]) / n
@@ -213,7 +216,6 @@ def _per_rss_probe(n: int) -> float | None:
 
 def run(cfg: Mapping) -> dict[str, Any]:
     """Runs every figure and returns the results dict (the JSON written by main)."""
-
 
     cfg = dict(cfg)
     n, batch = int(cfg["items"]), int(cfg["batch"])
@@ -297,13 +299,15 @@ def run(cfg: Mapping) -> dict[str, Any]:
 
     record(
         "update_small",
-        _interleaved({"per": lambda: update_per(False), "caps": lambda: update_caps(False)}, reps,
-                     inner),
+        _interleaved(
+            {"per": lambda: update_per(False), "caps": lambda: update_caps(False)}, reps, inner
+        ),
     )
     record(
         "update_small_sample",
-        _interleaved({"per": lambda: update_per(True), "caps": lambda: update_caps(True)}, reps,
-                     inner),
+        _interleaved(
+            {"per": lambda: update_per(True), "caps": lambda: update_caps(True)}, reps, inner
+        ),
     )
 
     # 5: the online pattern: write `write` items into the full buffer, then sample
@@ -354,7 +358,9 @@ def _finish(cfg: Mapping, figures: dict, memory: dict) -> dict[str, Any]:
     ratios, checks = {}, {}
 
     def within(got, limits) -> bool:
-        return all(lim is None or (g is not None and g <= lim) for g, lim in zip(got, limits, strict=True))
+        return all(
+            lim is None or (g is not None and g <= lim) for g, lim in zip(got, limits, strict=True)
+        )
 
     for key, row in figures.items():
         stat = "mean" if key == "write_sample_mean" else "median"
@@ -366,18 +372,29 @@ def _finish(cfg: Mapping, figures: dict, memory: dict) -> dict[str, Any]:
         }
         if key in MUST_SHOW:
             got = (ratios[key]["caps_vs_random"], ratios[key]["caps_vs_per"])
-            checks[key] = {"goal": MUST_SHOW[key], "ratios": got, "pass": within(got, MUST_SHOW[key])}
+            checks[key] = {
+                "goal": MUST_SHOW[key],
+                "ratios": got,
+                "pass": within(got, MUST_SHOW[key]),
+            }
             if key in MUST_SHOW_WORST:
                 checks[key]["worst"] = MUST_SHOW_WORST[key]
                 checks[key]["pass_worst"] = within(got, MUST_SHOW_WORST[key])
     peak = memory["caps"]["bytes_per_item_peak"]
-    checks["memory"] = {"goal": MEMORY_LIMIT_BYTES_PER_ITEM, "bytes_per_item_peak": peak,
-                        "pass": peak <= MEMORY_LIMIT_BYTES_PER_ITEM}
+    checks["memory"] = {
+        "goal": MEMORY_LIMIT_BYTES_PER_ITEM,
+        "bytes_per_item_peak": peak,
+        "pass": peak <= MEMORY_LIMIT_BYTES_PER_ITEM,
+    }
     return {
         "config": dict(cfg),
-        "machine": {"torch_threads": torch.get_num_threads(), "cpus": os.cpu_count(),
-                    "load_average": os.getloadavg(), "clock": cfg["clock"],
-                    "max_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024},
+        "machine": {
+            "torch_threads": torch.get_num_threads(),
+            "cpus": os.cpu_count(),
+            "load_average": os.getloadavg(),
+            "clock": cfg["clock"],
+            "max_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+        },
         "figures": {k: v for k, v in figures.items() if k != "write_sample_mean"},
         "ratios": ratios,
         "memory": memory,
@@ -418,6 +435,7 @@ def format_table(result: Mapping) -> str:
         f"{mem['caps']['bytes_per_item_peak']:.2f} peak, + {mem['caps']['bytes_fixed'] / 1024:.0f} KiB "
         "O(K) (exact array bytes) | - | - |"
     )
+
     def ratios_text(got) -> str:
         return " / ".join("-" if g is None else f"{g:.2f}x" for g in got)
 
@@ -427,14 +445,20 @@ def format_table(result: Mapping) -> str:
     checks = []
     for key, c in result["must_show"].items():
         if key == "memory":
-            checks.append(f"- memory: {'PASS' if c['pass'] else 'FAIL'} "
-                          f"{c['bytes_per_item_peak']:.2f} bytes/item (goal <= {c['goal']})")
+            checks.append(
+                f"- memory: {'PASS' if c['pass'] else 'FAIL'} "
+                f"{c['bytes_per_item_peak']:.2f} bytes/item (goal <= {c['goal']})"
+            )
             continue
-        line = (f"- {key}: {'PASS' if c['pass'] else 'FAIL'} vs Random / PER "
-                f"{ratios_text(c['ratios'])} (goal {goal_text(c['goal'])})")
+        line = (
+            f"- {key}: {'PASS' if c['pass'] else 'FAIL'} vs Random / PER "
+            f"{ratios_text(c['ratios'])} (goal {goal_text(c['goal'])})"
+        )
         if "pass_worst" in c:
-            line += (f"; worst-case bound ({goal_text(c['worst'])}) "
-                     f"{'PASS' if c['pass_worst'] else 'FAIL'}")
+            line += (
+                f"; worst-case bound ({goal_text(c['worst'])}) "
+                f"{'PASS' if c['pass_worst'] else 'FAIL'}"
+            )
         checks.append(line)
     machine = result["machine"]
     note = (

@@ -36,7 +36,9 @@ def main(cfg: DictConfig) -> None:
 if __name__ == "__main__":
     bad = unknown_override_keys(sys.argv[1:])
     if bad:
-        print(f"evaluate.py: error: unknown key {bad[0]!r}; valid keys: {', '.join(valid_keys())}",
-              file=sys.stderr)
+        print(
+            f"evaluate.py: error: unknown key {bad[0]!r}; valid keys: {', '.join(valid_keys())}",
+            file=sys.stderr,
+        )
         sys.exit(EXIT_BAD_INPUT)
     main()

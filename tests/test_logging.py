@@ -21,8 +21,13 @@ WANDB = str(Path(sys.executable).with_name("wandb"))
 
 def read_run(run_dir: str) -> dict:
     """``wandb leet inspect --summary --json`` of an offline run folder (the CLI of wandb 0.31)."""
-    out = subprocess.run([WANDB, "leet", "inspect", "--summary", "--json", run_dir],
-                         capture_output=True, text=True, timeout=120, check=True)
+    out = subprocess.run(
+        [WANDB, "leet", "inspect", "--summary", "--json", run_dir],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        check=True,
+    )
     return json.loads(out.stdout)
 
 
@@ -30,7 +35,9 @@ def scene(n_agents: int = 2):
     td = empty_scene()
     for a in range(n_agents):
         td["agents_mask"][a] = True
-        td["agents_past"][a, -1] = torch.tensor([10.0 + 12 * a, 3.5 * a, 1, 0, 8, 5, 2, 1, float(a == 1)])
+        td["agents_past"][a, -1] = torch.tensor(
+            [10.0 + 12 * a, 3.5 * a, 1, 0, 8, 5, 2, 1, float(a == 1)]
+        )
     td["map_mask"][0] = True
     td["map"][0, :, 0] = torch.linspace(-10, 80, 20)
     td["map"][0, :, 4] = 1.0
@@ -79,15 +86,36 @@ def test_offline_run_reads_back_and_resumes(tmp_path, monkeypatch):
     monkeypatch.delenv("WANDB_MODE", raising=False)
     ckpt = tmp_path / "planner.pt"
     ckpt.write_bytes(b"weights")
-    lg = RunLogger("offline", str(tmp_path), project="caps-rl-test", config={"rounds": 2, "sampler": {"alpha": 1.0}})
+    lg = RunLogger(
+        "offline",
+        str(tmp_path),
+        project="caps-rl-test",
+        config={"rounds": 2, "sampler": {"alpha": 1.0}},
+    )
     run_id = lg.run_id
     for r in range(2):
-        lg.log_scalars(r, {"collect/samples": 10 * (r + 1), "stage1/perplexity": torch.tensor(3.0),
-                           "stage2/loss": np.float32(1.5), "sampler/effective_sample_size": 7})
-    lg.log_clusters(1, [5, 0, 3], [0.4, 0.0, 0.6], [0.5, 0.0, 1.0], {0: [scene()], 2: [scene(), scene(1)]})
-    lg.log_eval(1, {"overall": {"ds": 55.0, "sr": 50.0, "rc": 80.0, "n": 2},
-                    "families": {"cruise": {"ds": 60.0, "sr": 100.0, "rc": 90.0, "n": 1},
-                                 "cut_in": {"ds": 50.0, "sr": 0.0, "rc": 70.0, "n": 1}}})
+        lg.log_scalars(
+            r,
+            {
+                "collect/samples": 10 * (r + 1),
+                "stage1/perplexity": torch.tensor(3.0),
+                "stage2/loss": np.float32(1.5),
+                "sampler/effective_sample_size": 7,
+            },
+        )
+    lg.log_clusters(
+        1, [5, 0, 3], [0.4, 0.0, 0.6], [0.5, 0.0, 1.0], {0: [scene()], 2: [scene(), scene(1)]}
+    )
+    lg.log_eval(
+        1,
+        {
+            "overall": {"ds": 55.0, "sr": 50.0, "rc": 80.0, "n": 2},
+            "families": {
+                "cruise": {"ds": 60.0, "sr": 100.0, "rc": 90.0, "n": 1},
+                "cut_in": {"ds": 50.0, "sr": 0.0, "rc": 70.0, "n": 1},
+            },
+        },
+    )
     lg.log_checkpoint(str(ckpt), 1)
     first = lg.run_dir
     lg.finish()
@@ -98,9 +126,20 @@ def test_offline_run_reads_back_and_resumes(tmp_path, monkeypatch):
     assert run["config"]["rounds"] == 2
     s = run["summary"]
     assert s["round"] == 1 and s["collect/samples"] == 20
-    for key in ("stage1/perplexity", "stage2/loss", "sampler/effective_sample_size", "sampler/cluster_histogram",
-                "sampler/clusters", "sampler/cluster_probability_table", "eval/ds", "eval/sr", "eval/rc",
-                "eval/ds/cruise", "eval/sr/cut_in", "eval/families"):
+    for key in (
+        "stage1/perplexity",
+        "stage2/loss",
+        "sampler/effective_sample_size",
+        "sampler/cluster_histogram",
+        "sampler/clusters",
+        "sampler/cluster_probability_table",
+        "eval/ds",
+        "eval/sr",
+        "eval/rc",
+        "eval/ds/cruise",
+        "eval/sr/cut_in",
+        "eval/families",
+    ):
         assert key in s, key
     assert s["sampler/cluster_histogram"]["values"] == [5, 0, 3]
     assert s["sampler/clusters"]["nrows"] == 2  # clusters 0 and 2 (the empty one is left out)

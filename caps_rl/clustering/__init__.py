@@ -9,4 +9,11 @@ from caps_rl.clustering.registry import (
     make_sampler,
 )
 
-__all__ = ["NAMES", "STRATEGIES", "KMeansClusterer", "SamplingStrategy", "label_stats", "make_sampler"]
+__all__ = [
+    "NAMES",
+    "STRATEGIES",
+    "KMeansClusterer",
+    "SamplingStrategy",
+    "label_stats",
+    "make_sampler",
+]

@@ -25,7 +25,11 @@ N_INIT = 3
 
 def _plans(samples: TensorDictBase | torch.Tensor) -> torch.Tensor:
     """[B, T, >=2] plans from a scene batch (its `expert_plan`) or a plan tensor."""
-    plans = samples.get(TRAJECTORY_KEY) if isinstance(samples, TensorDictBase) else torch.as_tensor(samples)
+    plans = (
+        samples.get(TRAJECTORY_KEY)
+        if isinstance(samples, TensorDictBase)
+        else torch.as_tensor(samples)
+    )
     if plans.ndim != 3 or plans.shape[-1] < 2:
         raise ValueError(f"plans must be [B, T, >=2], got shape {tuple(plans.shape)}")
     return plans.detach().to("cpu", torch.float32)

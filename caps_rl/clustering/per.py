@@ -14,11 +14,15 @@ PER_BETA = 0.4  # importance-weight exponent
 PER_EPS = 1e-6  # added to every priority so that no sample becomes undrawable
 
 
-def make_per_sampler(capacity: int, alpha: float = PER_ALPHA, beta: float = PER_BETA, eps: float = PER_EPS):
+def make_per_sampler(
+    capacity: int, alpha: float = PER_ALPHA, beta: float = PER_BETA, eps: float = PER_EPS
+):
     return PrioritizedSampler(capacity, alpha=alpha, beta=beta, eps=eps)
 
 
 def update_loss_priority(rb, index: torch.Tensor, per_sample_loss: torch.Tensor) -> None:
     """Priorities of the drawn slots `index` := their per-sample imitation loss (>= 0, finite)."""
-    loss = torch.nan_to_num(per_sample_loss.detach().float().cpu(), nan=0.0, posinf=0.0).clamp_min(0.0)
+    loss = torch.nan_to_num(per_sample_loss.detach().float().cpu(), nan=0.0, posinf=0.0).clamp_min(
+        0.0
+    )
     rb.update_priority(torch.as_tensor(index).reshape(-1).cpu(), loss.reshape(-1))

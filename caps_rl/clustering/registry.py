@@ -106,7 +106,9 @@ class SamplingStrategy:
             return {}
         if self.labels == "vq":
             if stage1_model is None:
-                raise ValueError(f"sampler={self.name!r} re-clusters with a stage I model: pass stage1_model")
+                raise ValueError(
+                    f"sampler={self.name!r} re-clusters with a stage I model: pass stage1_model"
+                )
             from caps_rl.clustering.caps import VQClusterer
 
             self.clusterer = VQClusterer(stage1_model, batch_size=batch_size)

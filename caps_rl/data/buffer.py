@@ -71,7 +71,9 @@ def make_buffer(
         scratch_dir = str(scratch)
     storage = LazyMemmapStorage(capacity, scratch_dir=scratch_dir, existsok=True)
     return TensorDictReplayBuffer(
-        storage=storage, sampler=sampler if sampler is not None else RandomSampler(), batch_size=batch_size
+        storage=storage,
+        sampler=sampler if sampler is not None else RandomSampler(),
+        batch_size=batch_size,
     )
 
 
@@ -88,7 +90,9 @@ def finite_mask(samples: TensorDictBase) -> torch.Tensor:
 def add_samples(rb: TensorDictReplayBuffer, samples: TensorDictBase) -> InsertResult:
     """Extend `rb` with the finite samples of `samples` [B]; non-finite ones are refused."""
     if samples.batch_dims != 1:
-        raise ValueError(f"samples must have one batch dim [B], got batch_size {samples.batch_size}")
+        raise ValueError(
+            f"samples must have one batch dim [B], got batch_size {samples.batch_size}"
+        )
     ok = finite_mask(samples)
     refused = int((~ok).sum())
     good = samples[ok] if refused else samples
@@ -152,7 +156,9 @@ def reassign_clusters(
     ids = torch.empty(n, dtype=torch.int16)
     from tqdm import tqdm
 
-    with tqdm(total=n, desc="cluster ids", unit="smp", disable=not progress, dynamic_ncols=True) as bar:
+    with tqdm(
+        total=n, desc="cluster ids", unit="smp", disable=not progress, dynamic_ncols=True
+    ) as bar:
         for idx, td in iter_stored(rb, batch_size, keys):
             ids[idx] = torch.as_tensor(fn(td)).reshape(-1).to(torch.int16).cpu()
             bar.update(len(idx))
@@ -182,7 +188,9 @@ def _sampler_name(sampler: Sampler) -> str:
     return f"{type(sampler).__module__}.{type(sampler).__qualname__}"
 
 
-def save_buffer(rb: TensorDictReplayBuffer, directory: str | os.PathLike, meta: dict | None = None) -> Path:
+def save_buffer(
+    rb: TensorDictReplayBuffer, directory: str | os.PathLike, meta: dict | None = None
+) -> Path:
     """Write `rb` (storage, sampler, writer) and `meta` to `directory`, atomically.
 
     The new version is written to a sibling temp directory, then renamed into place; the previous
@@ -284,7 +292,9 @@ def restore_buffer(rb: TensorDictReplayBuffer, directory: str | os.PathLike) -> 
     path = _resolve(directory)
     manifest = read_manifest(path)
     if manifest.get("format") != FORMAT_VERSION:
-        raise ValueError(f"buffer format {manifest.get('format')!r} in {str(path)!r}; expected {FORMAT_VERSION}")
+        raise ValueError(
+            f"buffer format {manifest.get('format')!r} in {str(path)!r}; expected {FORMAT_VERSION}"
+        )
     cap = rb.storage.max_size
     if cap < manifest["len"]:
         raise ValueError(f"capacity={cap} is smaller than the {manifest['len']} saved samples")
@@ -314,7 +324,9 @@ def restore_buffer(rb: TensorDictReplayBuffer, directory: str | os.PathLike) -> 
         rb.writer.loads(path / RB_DIR / "writer")
         register_items(rb)
     if len(rb) != manifest["len"]:
-        raise ValueError(f"loaded {len(rb)} samples from {str(path)!r}, manifest says {manifest['len']}")
+        raise ValueError(
+            f"loaded {len(rb)} samples from {str(path)!r}, manifest says {manifest['len']}"
+        )
     return manifest.get("meta", {})
 
 

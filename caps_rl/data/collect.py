@@ -102,12 +102,20 @@ class MixedPolicy(TensorDictModuleBase):
         self.weights = weights if weights is not None else {}
         self.version = 0
         self.planner: Planner | None = None  # built at the first learner frame
-        self.in_keys = ["expert_plan", EXPERT_KEY, VERSION_KEY, ("meta", "episode"), ("info", "error")]
+        self.in_keys = [
+            "expert_plan",
+            EXPERT_KEY,
+            VERSION_KEY,
+            ("meta", "episode"),
+            ("info", "error"),
+        ]
         self.out_keys = ["action"]
 
     def _planner(self, version: int) -> Planner:
         if self.planner_cfg is None:
-            raise RuntimeError("a learner-driven episode reached a collector built without planner_cfg")
+            raise RuntimeError(
+                "a learner-driven episode reached a collector built without planner_cfg"
+            )
         if self.planner is None:
             self.planner = Planner(self.planner_cfg).eval()
         if version != self.version:
@@ -130,7 +138,9 @@ class MixedPolicy(TensorDictModuleBase):
             & ~flat.get(("info", "error")).reshape(-1).bool()
         )
         if bool(learner.any()):
-            scene = flat.select(*PLANNER_IN_KEYS)  # only what the planner reads: no copy of the rest
+            scene = flat.select(
+                *PLANNER_IN_KEYS
+            )  # only what the planner reads: no copy of the rest
             versions = flat.get(VERSION_KEY).reshape(-1)
             for version in torch.unique(versions[learner]).tolist():
                 idx = (learner & (versions == version)).nonzero().squeeze(-1)
@@ -242,7 +252,9 @@ class CollectEnv(DrivingEnv):
             self._failed = True
             return self._blank(self.job.episode, error=True, done=False, step=False)
         self.episode = self.job.episode
-        if self.max_episode_s is not None:  # shorter episodes (smoke runs): the time limit truncates
+        if (
+            self.max_episode_s is not None
+        ):  # shorter episodes (smoke runs): the time limit truncates
             self.scenario.time_limit_s = min(float(self.scenario.time_limit_s), self.max_episode_s)
         return self._mark(out, self.job.episode, error=False)
 
@@ -309,7 +321,11 @@ class EpisodeAssembler:
         flat = batch.reshape(-1)
         episodes = flat.get(("meta", "episode")).reshape(-1)
         done = flat.get(("next", "done")).reshape(-1)
-        workers = flat.get(WORKER_KEY).reshape(-1) if WORKER_KEY in flat.keys() else torch.zeros_like(episodes)
+        workers = (
+            flat.get(WORKER_KEY).reshape(-1)
+            if WORKER_KEY in flat.keys()
+            else torch.zeros_like(episodes)
+        )
         finished = []
         for ep in torch.unique(episodes).tolist():
             if ep < 0:
@@ -326,7 +342,9 @@ class EpisodeAssembler:
             self.idle_batches[w] = self.idle_batches.get(w, 0) + 1 if idle else 0
             for ep in [e for e in self._parts if self._worker_of.get(e) == w and e != newest]:
                 del self._parts[ep]
-                finished.append(EpisodeResult(ep, None, error="frames lost (the collector dropped a batch)"))
+                finished.append(
+                    EpisodeResult(ep, None, error="frames lost (the collector dropped a batch)")
+                )
         return finished
 
     def drop_in_flight(self, reason: str) -> list[EpisodeResult]:
@@ -424,7 +442,9 @@ class CollectConfig:
     frames_per_batch: int = FRAMES_PER_BATCH  # per worker
     max_restarts: int = 3  # collectors rebuilt after a worker died, per call, before giving up
     ray_address: str | None = None  # None: start a local Ray instance
-    max_episode_s: float | None = None  # cap on the scenarios' time limits [s] (smoke runs); None: theirs
+    max_episode_s: float | None = (
+        None  # cap on the scenarios' time limits [s] (smoke runs); None: theirs
+    )
     progress: bool = True
 
     def __post_init__(self) -> None:
@@ -441,7 +461,9 @@ class CollectConfig:
         if self.max_restarts < 0:
             raise ValueError(f"collect.max_restarts must be >= 0, got {self.max_restarts}")
         if self.max_episode_s is not None and self.max_episode_s <= 0:
-            raise ValueError(f"collect.max_episode_s must be > 0 (or None), got {self.max_episode_s}")
+            raise ValueError(
+                f"collect.max_episode_s must be > 0 (or None), got {self.max_episode_s}"
+            )
 
 
 # --- the collector -------------------------------------------------------------------------------
@@ -468,7 +490,12 @@ class EpisodeCollector:
     env_kwargs: extra `CollectEnv` arguments (e.g. `scenario_factory`), picklable.
     """
 
-    def __init__(self, cfg: CollectConfig | None = None, planner_cfg: Any | None = None, env_kwargs: dict | None = None):
+    def __init__(
+        self,
+        cfg: CollectConfig | None = None,
+        planner_cfg: Any | None = None,
+        env_kwargs: dict | None = None,
+    ):
         self.cfg = cfg or CollectConfig()
         self.planner_cfg = planner_cfg
         self.env_kwargs = dict(env_kwargs or {})
@@ -525,19 +552,31 @@ class EpisodeCollector:
 
             weights = {v: self._weights[v] for v in {j.version for j in ray_jobs} if v}
             env_fns = [
-                functools.partial(make_collect_env, list(ray_jobs[w::n]), worker=w, **self.env_kwargs)
+                functools.partial(
+                    make_collect_env, list(ray_jobs[w::n]), worker=w, **self.env_kwargs
+                )
                 for w in range(n)
             ]
-            init = {"address": cfg.ray_address} if cfg.ray_address else {"num_cpus": n, "include_dashboard": False}
-            warnings.filterwarnings("ignore", message="The policy is not an nn.Module")  # factory policies
-            warnings.filterwarnings("ignore", message="RayCollector iteration started before weight")
+            init = (
+                {"address": cfg.ray_address}
+                if cfg.ray_address
+                else {"num_cpus": n, "include_dashboard": False}
+            )
+            warnings.filterwarnings(
+                "ignore", message="The policy is not an nn.Module"
+            )  # factory policies
+            warnings.filterwarnings(
+                "ignore", message="RayCollector iteration started before weight"
+            )
             self._collector = RayCollector(
                 env_fns,
                 policy_factory=functools.partial(make_policy, self.planner_cfg, weights),
                 collector_class=Collector,
                 collector_kwargs={"auto_register_policy_transforms": False},
                 frames_per_batch=cfg.frames_per_batch * n,
-                total_frames=cfg.frames_per_batch * n * RAY_ENDLESS_BATCHES,  # -1 means 0 batches there
+                total_frames=cfg.frames_per_batch
+                * n
+                * RAY_ENDLESS_BATCHES,  # -1 means 0 batches there
                 sync=False,
                 ray_init_config=init,
                 remote_configs={"num_cpus": 1},
@@ -547,7 +586,9 @@ class EpisodeCollector:
             kwargs = dict(self.env_kwargs)
             if cfg.workers == 0:  # the env runs in this thread: idling would only stall the caller
                 kwargs.setdefault("drain_sleep_s", 0.0)
-            env_fns = [functools.partial(make_collect_env, jobs, worker=w, **kwargs) for w in range(n)]
+            env_fns = [
+                functools.partial(make_collect_env, jobs, worker=w, **kwargs) for w in range(n)
+            ]
             factory = functools.partial(make_policy, self.planner_cfg, weights)
             if cfg.workers == 0:
                 self._collector = Collector(
@@ -555,18 +596,26 @@ class EpisodeCollector:
                 )
             elif cfg.sync:
                 self._collector = MultiSyncCollector(
-                    env_fns, policy_factory=[factory] * n, frames_per_batch=cfg.frames_per_batch * n, **opts
+                    env_fns,
+                    policy_factory=[factory] * n,
+                    frames_per_batch=cfg.frames_per_batch * n,
+                    **opts,
                 )
             else:
                 self._collector = LosslessAsyncCollector(
-                    env_fns, policy_factory=[factory] * n, frames_per_batch=cfg.frames_per_batch, **opts
+                    env_fns,
+                    policy_factory=[factory] * n,
+                    frames_per_batch=cfg.frames_per_batch,
+                    **opts,
                 )
         self._iter = iter(self._collector)
 
     def publish(self, planner) -> int:
         """Make `planner`'s current weights the next version; returns the version number."""
         if self.planner_cfg is None:
-            raise ValueError("EpisodeCollector was built without planner_cfg: it cannot run a planner")
+            raise ValueError(
+                "EpisodeCollector was built without planner_cfg: it cannot run a planner"
+            )
         if self.cfg.backend != "ray":
             self._shared()
         self.version += 1
@@ -607,11 +656,14 @@ class EpisodeCollector:
             raise ValueError(f"beta={beta} < 1 needs a learned planner to drive (got planner=None)")
         version = self.publish(planner) if planner is not None else 0
         todo = {
-            e: Job(e, s, expert_drives(e, beta, cfg.seed), version) for e, s in zip(ids, specs, strict=True)
+            e: Job(e, s, expert_drives(e, beta, cfg.seed), version)
+            for e, s in zip(ids, specs, strict=True)
         }
         from tqdm import tqdm
 
-        bar = tqdm(total=len(todo), desc="collect", unit="ep", disable=not cfg.progress, dynamic_ncols=True)
+        bar = tqdm(
+            total=len(todo), desc="collect", unit="ep", disable=not cfg.progress, dynamic_ncols=True
+        )
         t0 = time.perf_counter()
         restarts = 0
         n_workers = max(cfg.workers, 1)
@@ -635,17 +687,26 @@ class EpisodeCollector:
                         if not queue_empty and self._jobs.empty():
                             queue_empty = True
                             assembler.idle_batches.clear()  # count idle batches from now on
-                        if queue_empty and all(assembler.idle_batches.get(w, 0) >= 2 for w in range(n_workers)):
+                        if queue_empty and all(
+                            assembler.idle_batches.get(w, 0) >= 2 for w in range(n_workers)
+                        ):
                             # every worker idled twice since the queue emptied: what is left was lost
-                            results += [EpisodeResult(e, None, error="frames lost (never seen)") for e in todo]
+                            results += [
+                                EpisodeResult(e, None, error="frames lost (never seen)")
+                                for e in todo
+                            ]
                         for result in results:
                             if result.episode not in todo:
                                 continue
                             del todo[result.episode]
                             stats.add(result)
                             stats.wall_s = time.perf_counter() - t0
-                            bar.set_postfix(samples=stats.samples, sps=f"{stats.samples_per_s:.1f}",
-                                            dropped=stats.dropped, refresh=False)
+                            bar.set_postfix(
+                                samples=stats.samples,
+                                sps=f"{stats.samples_per_s:.1f}",
+                                dropped=stats.dropped,
+                                refresh=False,
+                            )
                             bar.update(1)
                             yield result
                 except Exception as exc:  # a worker died: drop what was in flight, rebuild, go on
@@ -656,14 +717,19 @@ class EpisodeCollector:
                         ) from exc
                     restarts += 1
                     stats.restarts += 1
-                    print(f"collect: collector failed ({type(exc).__name__}: {exc}); restarting",
-                          file=sys.stderr, flush=True)
+                    print(
+                        f"collect: collector failed ({type(exc).__name__}: {exc}); restarting",
+                        file=sys.stderr,
+                        flush=True,
+                    )
                     self._stop_collector()
                     queued = self._drain_queue()
                     for job in list(todo.values()):
                         if job.episode not in queued:  # taken by a worker: in flight, lost
                             del todo[job.episode]
-                            result = EpisodeResult(job.episode, None, error=f"worker died: {type(exc).__name__}")
+                            result = EpisodeResult(
+                                job.episode, None, error=f"worker died: {type(exc).__name__}"
+                            )
                             stats.add(result)
                             bar.update(1)
                             yield result
@@ -680,7 +746,9 @@ class EpisodeCollector:
     def _drain_queue(self) -> set[int]:
         """Episode ids of the jobs still queued (removed from the queue)."""
         if self.cfg.backend == "ray" or self._jobs is None:
-            return set()  # ray: jobs are dealt up front; every unfinished one was in a dead worker's list
+            return (
+                set()
+            )  # ray: jobs are dealt up front; every unfinished one was in a dead worker's list
         out = set()
         while True:
             try:
@@ -718,7 +786,9 @@ def collect_episodes(
     stats = CollectStats()
     planner_cfg = getattr(planner, "cfg", None)
     with EpisodeCollector(cfg, planner_cfg, env_kwargs) as collector:
-        results = list(collector.collect(specs, episode_ids=episode_ids, planner=planner, stats=stats))
+        results = list(
+            collector.collect(specs, episode_ids=episode_ids, planner=planner, stats=stats)
+        )
     kept = sorted((r for r in results if r.samples is not None), key=lambda r: r.episode)
     return [r.samples for r in kept], stats
 

@@ -252,7 +252,9 @@ class CAPSPrioritizedSampler(Sampler):
         self._code_dtype = np.uint8 if self._k <= _UINT8_MAX_CLUSTERS else np.int16
         self._groups = self._k + 1  # group 0 = unlabelled, 1 + c = cluster c
         self._nblk = -(-self._capacity // (1 << _BLOCK_BITS))
-        self._segbase = (np.arange(self._groups * self._nblk, dtype=np.int64) % self._nblk) << _BLOCK_BITS
+        self._segbase = (
+            np.arange(self._groups * self._nblk, dtype=np.int64) % self._nblk
+        ) << _BLOCK_BITS
         self._pending_cap = max(1, self._capacity // _PENDING_DIVISOR)
         self._ndim = 1
         self._shape: tuple[int, ...] | None = None
@@ -406,7 +408,9 @@ class CAPSPrioritizedSampler(Sampler):
                 column = column.reshape(-1)
             return column[index.to(column.device)].cpu()
         try:  # other storages (e.g. ListStorage of TensorDicts): ask for the items
-            data = storage.get(index if self._ndim == 1 else torch.unravel_index(index, self._shape))
+            data = storage.get(
+                index if self._ndim == 1 else torch.unravel_index(index, self._shape)
+            )
         except Exception:  # noqa: BLE001 - an unreadable storage leaves the items unlabelled
             return None
         if is_tensor_collection(data):
@@ -488,8 +492,7 @@ class CAPSPrioritizedSampler(Sampler):
             if lo < UNLABELLED or hi >= self._k:
                 bad = lo if lo < UNLABELLED else hi
                 raise ValueError(
-                    f"{what} contains {bad}, outside [-1, num_clusters={self._k}) "
-                    "(-1 = unlabelled)"
+                    f"{what} contains {bad}, outside [-1, num_clusters={self._k}) (-1 = unlabelled)"
                 )
         ids = ids.reshape(-1).numpy()
         codes = np.empty(n, dtype=self._code_dtype)
@@ -705,7 +708,9 @@ class CAPSPrioritizedSampler(Sampler):
             base = np.concatenate(([0], np.cumsum([x.size for x in local])[:-1]))
             source = (base[:, None] + first).T.ravel()
             target = np.concatenate(([0], self._seg_end[:-1]))
-            perm[:] = np.concatenate(local)[np.arange(size) + np.repeat(source - target, run.ravel())]
+            perm[:] = np.concatenate(local)[
+                np.arange(size) + np.repeat(source - target, run.ravel())
+            ]
         self._perm = perm
         self._build_seg_guide()
         self._main_counts = self._counts[1:].copy()
@@ -828,9 +833,7 @@ class CAPSPrioritizedSampler(Sampler):
         low = self._perm[pos]
         if self._nblk == 1:
             return low.astype(np.int64)
-        seg = _fix_up(
-            self._seg_end, self._seg_guide[pos >> self._seg_shift], pos, self._seg_steps
-        )
+        seg = _fix_up(self._seg_end, self._seg_guide[pos >> self._seg_shift], pos, self._seg_steps)
         return self._segbase[seg] + low
 
     def _uniform(self, n: int) -> np.ndarray:
@@ -893,7 +896,9 @@ class CAPSPrioritizedSampler(Sampler):
             # the fresh members, and one round almost always settles every draw
             g = np.tile(group[todo], _CANDIDATES)
             # u * m < m on the 2**-53 grid for m < 2**53: no clamp needed
-            pos = self._main_start[g] + (self._uniform(g.size) * self._main_float[g]).astype(np.int64)
+            pos = self._main_start[g] + (self._uniform(g.size) * self._main_float[g]).astype(
+                np.int64
+            )
             cand = self._slots_at(pos).reshape(_CANDIDATES, todo.size)
             ok = ~self._in_pending(cand.ravel()).reshape(_CANDIDATES, todo.size)
             pick = cand[-1]
@@ -960,8 +965,10 @@ class CAPSPrioritizedSampler(Sampler):
         }
 
     def _arrays(self) -> dict[str, np.ndarray]:
-        pending = np.concatenate([self._pending, *self._pending_chunks]) if self._n_pending else (
-            np.zeros(0, dtype=np.int32)
+        pending = (
+            np.concatenate([self._pending, *self._pending_chunks])
+            if self._n_pending
+            else (np.zeros(0, dtype=np.int32))
         )
         return {
             "codes": self._codes,

@@ -21,13 +21,21 @@ def synthetic_scenes(n: int, seed: int = 0) -> TensorDict:
     g = torch.Generator().manual_seed(seed)
     td = empty_scene().expand(n).clone()
     v = 5.0 + 25.0 * torch.rand(n, generator=g)
-    a = torch.where(torch.rand(n, generator=g) < 0.2, -6.0 * torch.rand(n, generator=g), torch.randn(n, generator=g))
-    lane = torch.randint(-1, 2, (n,), generator=g).float() * 4.0 * (torch.rand(n, generator=g) < 0.3)
+    a = torch.where(
+        torch.rand(n, generator=g) < 0.2,
+        -6.0 * torch.rand(n, generator=g),
+        torch.randn(n, generator=g),
+    )
+    lane = (
+        torch.randint(-1, 2, (n,), generator=g).float() * 4.0 * (torch.rand(n, generator=g) < 0.3)
+    )
     t_f = DT * torch.arange(1, FUTURE_STEPS + 1)
     speed = (v[:, None] + a[:, None] * t_f).clamp_min(0.0)
     x = torch.cumsum(speed * DT, 1)
     y = lane[:, None] * torch.clamp(t_f / 2.0, max=1.0)
-    heading = torch.atan2(torch.diff(y, prepend=torch.zeros(n, 1)), torch.diff(x, prepend=torch.zeros(n, 1)))
+    heading = torch.atan2(
+        torch.diff(y, prepend=torch.zeros(n, 1)), torch.diff(x, prepend=torch.zeros(n, 1))
+    )
     plan = torch.stack([x, y, heading, speed], -1)
     td["expert_plan"] = plan
     td["ego_future"] = plan
@@ -91,7 +99,9 @@ def tiny_planner_config():
     from caps_rl.models.encoder import EncoderConfig
     from caps_rl.models.planner import PlannerConfig
 
-    return PlannerConfig(encoder=EncoderConfig(**TINY_ENCODER), decoder=DecoderConfig(**TINY_DECODER))
+    return PlannerConfig(
+        encoder=EncoderConfig(**TINY_ENCODER), decoder=DecoderConfig(**TINY_DECODER)
+    )
 
 
 def tiny_stage1_config(variant: str = "caps", n_codes: int = 8):

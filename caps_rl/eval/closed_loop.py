@@ -36,8 +36,10 @@ def _next_lane(scenario, lane_index):
     """The lane after ``lane_index`` along the route (highway-env's next-lane rule), or None."""
     try:
         nxt = scenario.road.network.next_lane(
-            lane_index, route=route_from(scenario.route, lane_index),
-            position=scenario.ego.position, np_random=scenario.road.np_random,
+            lane_index,
+            route=route_from(scenario.route, lane_index),
+            position=scenario.ego.position,
+            np_random=scenario.road.np_random,
         )
     except (KeyError, IndexError, ValueError):
         return None
@@ -136,10 +138,26 @@ def run_episode(
     """
     scenario = scenario_factory(spec)  # a Scenario is reset by its constructor, ready to run
     driver.reset(scenario)
-    limit = max_steps if max_steps is not None else int(math.ceil(scenario.time_limit_s / DT)) + STEP_SLACK
+    limit = (
+        max_steps
+        if max_steps is not None
+        else int(math.ceil(scenario.time_limit_s / DT)) + STEP_SLACK
+    )
 
-    rec: dict[str, list] = {k: [] for k in ("t", "x", "y", "heading", "speed", "progress_m",
-                                            "offroad", "ttc", "traffic_speed")}
+    rec: dict[str, list] = {
+        k: []
+        for k in (
+            "t",
+            "x",
+            "y",
+            "heading",
+            "speed",
+            "progress_m",
+            "offroad",
+            "ttc",
+            "traffic_speed",
+        )
+    }
     n_vehicle = n_static = 0
     prev = {"collided_vehicle": False, "collided_static": False}
 
@@ -174,7 +192,9 @@ def run_episode(
             )
         accel, steer = driver.act(scenario)
         if not (math.isfinite(accel) and math.isfinite(steer)):
-            raise ValueError(f"driver {driver.name!r} returned a non-finite action ({accel}, {steer})")
+            raise ValueError(
+                f"driver {driver.name!r} returned a non-finite action ({accel}, {steer})"
+            )
         scenario.step(float(accel), float(steer))
         steps += 1
         status = record()
@@ -187,13 +207,26 @@ def run_episode(
     if len(accel) > 1:
         accel[0], yaw_rate[0] = accel[1], yaw_rate[1]
     return EpisodeLog(
-        t=arr["t"], x=arr["x"], y=arr["y"], heading=heading, speed=arr["speed"], accel=accel,
-        yaw_rate=yaw_rate, progress_m=arr["progress_m"], offroad=arr["offroad"], ttc=arr["ttc"],
+        t=arr["t"],
+        x=arr["x"],
+        y=arr["y"],
+        heading=heading,
+        speed=arr["speed"],
+        accel=accel,
+        yaw_rate=yaw_rate,
+        progress_m=arr["progress_m"],
+        offroad=arr["offroad"],
+        ttc=arr["ttc"],
         traffic_speed=arr["traffic_speed"],
-        n_vehicle_collisions=n_vehicle, n_static_collisions=n_static,
-        route_length_m=float(scenario.route_length_m), time_limit_s=float(scenario.time_limit_s),
-        completed=bool(status["completed"]), timeout=bool(status["timeout"]),
-        family=spec.family, seed=int(spec.seed), policy=getattr(driver, "name", type(driver).__name__),
+        n_vehicle_collisions=n_vehicle,
+        n_static_collisions=n_static,
+        route_length_m=float(scenario.route_length_m),
+        time_limit_s=float(scenario.time_limit_s),
+        completed=bool(status["completed"]),
+        timeout=bool(status["timeout"]),
+        family=spec.family,
+        seed=int(spec.seed),
+        policy=getattr(driver, "name", type(driver).__name__),
     )
 
 
@@ -209,7 +242,11 @@ def _build_driver(policy: str | Callable[[], Driver], driver_kwargs: dict | None
 
 
 def _policy_name(policy) -> str:
-    return policy if isinstance(policy, str) else getattr(policy, "name", getattr(policy, "__name__", "driver"))
+    return (
+        policy
+        if isinstance(policy, str)
+        else getattr(policy, "name", getattr(policy, "__name__", "driver"))
+    )
 
 
 def render_frame(scenario) -> np.ndarray | None:
@@ -264,13 +301,17 @@ def evaluate_spec(
             _WORKER["driver"] = _build_driver(policy, driver_kwargs)
             _WORKER["key"] = key
         log = run_episode(
-            spec, _WORKER["driver"], scenario_factory=scenario_factory or _make_scenario,
+            spec,
+            _WORKER["driver"],
+            scenario_factory=scenario_factory or _make_scenario,
             on_step=grab if video_dir else None,
         )
         row = episode_metrics(log)
     except Exception as exc:  # noqa: BLE001 - recorded, not swallowed: the row carries it
         _WORKER.pop("key", None)  # rebuild the driver next time, its state may be broken
-        row = error_row(spec.family, spec.seed, _policy_name(policy), f"{type(exc).__name__}: {exc}")
+        row = error_row(
+            spec.family, spec.seed, _policy_name(policy), f"{type(exc).__name__}: {exc}"
+        )
         row["traceback"] = traceback.format_exc(limit=-6)
     if video_dir and frames and not row.get("success", False):
         name = f"{spec.family}_{spec.seed}_{_policy_name(policy)}.gif"
@@ -305,7 +346,9 @@ def run_suite(
     _build_driver(policy, driver_kwargs)  # fail fast (bad name / kwargs) before any rollout
     name = _policy_name(policy)
     rows: list[dict | None] = [None] * len(specs)
-    bar = tqdm(total=len(specs), desc=f"eval {name}", unit="scn", disable=not progress, dynamic_ncols=True)
+    bar = tqdm(
+        total=len(specs), desc=f"eval {name}", unit="scn", disable=not progress, dynamic_ncols=True
+    )
     try:
         if workers <= 1 or len(specs) <= 1:
             for i, spec in enumerate(specs):
@@ -318,7 +361,9 @@ def run_suite(
             )
             try:
                 futures = {
-                    pool.submit(evaluate_spec, spec, policy, driver_kwargs, video_dir, scenario_factory): i
+                    pool.submit(
+                        evaluate_spec, spec, policy, driver_kwargs, video_dir, scenario_factory
+                    ): i
                     for i, spec in enumerate(specs)
                 }
                 for fut in as_completed(futures):
@@ -326,7 +371,9 @@ def run_suite(
                     try:
                         rows[i] = fut.result()
                     except BrokenProcessPool as exc:
-                        rows[i] = error_row(specs[i].family, specs[i].seed, name, f"worker died: {exc}")
+                        rows[i] = error_row(
+                            specs[i].family, specs[i].seed, name, f"worker died: {exc}"
+                        )
                     bar.update(1)
             except BaseException:  # Ctrl-C or a bug here: do not wait for the rest of the suite
                 pool.shutdown(wait=False, cancel_futures=True)

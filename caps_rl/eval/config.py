@@ -34,8 +34,17 @@ class EvalConfig:
 
 
 # Hydra command-line flags that take the next argument as their value
-_FLAGS_WITH_VALUE = {"--config-path", "-cp", "--config-name", "-cn", "--config-dir", "-cd",
-                     "--experimental-rerun", "--info", "-i"}
+_FLAGS_WITH_VALUE = {
+    "--config-path",
+    "-cp",
+    "--config-name",
+    "-cn",
+    "--config-dir",
+    "-cd",
+    "--experimental-rerun",
+    "--info",
+    "-i",
+}
 
 
 def unknown_override_keys(argv: Sequence[str]) -> list[str]:

@@ -33,7 +33,9 @@ SMOOTH_WINDOW = 7  # [steps] 0.7 s at 10 Hz
 SMOOTH_ORDER = 2  # [-]
 
 TTC_CAP = 10.0  # [s] min TTC is reported capped (no closing leader = TTC_CAP), so means stay finite
-MIN_MOVED_M = 1.0  # [m] below this total distance the off-road share is measured in time, not distance
+MIN_MOVED_M = (
+    1.0  # [m] below this total distance the off-road share is measured in time, not distance
+)
 COMPLETION_EPS = 1e-9  # [s] tolerance on "completed within the time limit"
 
 
@@ -71,7 +73,18 @@ class EpisodeLog:
     policy: str = ""
     extra: dict = field(default_factory=dict)  # free-form per-episode info (not a metric input)
 
-    _ARRAYS = ("t", "x", "y", "heading", "speed", "accel", "yaw_rate", "progress_m", "offroad", "ttc")
+    _ARRAYS = (
+        "t",
+        "x",
+        "y",
+        "heading",
+        "speed",
+        "accel",
+        "yaw_rate",
+        "progress_m",
+        "offroad",
+        "ttc",
+    )
 
     def __post_init__(self) -> None:
         for name in self._ARRAYS:
@@ -82,11 +95,15 @@ class EpisodeLog:
             raise ValueError("EpisodeLog needs at least one recorded state (t is empty)")
         for name in self._ARRAYS:
             if getattr(self, name).shape != (n,):
-                raise ValueError(f"EpisodeLog.{name} has shape {getattr(self, name).shape}, expected ({n},)")
+                raise ValueError(
+                    f"EpisodeLog.{name} has shape {getattr(self, name).shape}, expected ({n},)"
+                )
         if self.traffic_speed is not None:
             self.traffic_speed = np.asarray(self.traffic_speed, dtype=np.float64)
             if self.traffic_speed.shape != (n,):
-                raise ValueError(f"EpisodeLog.traffic_speed has shape {self.traffic_speed.shape}, expected ({n},)")
+                raise ValueError(
+                    f"EpisodeLog.traffic_speed has shape {self.traffic_speed.shape}, expected ({n},)"
+                )
         if self.route_length_m <= 0:
             raise ValueError(f"EpisodeLog.route_length_m must be > 0, got {self.route_length_m}")
         if self.n_vehicle_collisions < 0 or self.n_static_collisions < 0:
@@ -197,7 +214,9 @@ def _savgol(values: np.ndarray, dt: float, window: int = SMOOTH_WINDOW, order: i
     start = np.clip(np.arange(n) - w // 2, 0, n - w)
     windows = np.lib.stride_tricks.sliding_window_view(v, w)[start]  # [n, w]
     coef = windows @ solve.T  # [n, order+1]
-    pos = (np.arange(n) - start).astype(np.float64)[:, None]  # position of each sample in its window
+    pos = (np.arange(n) - start).astype(np.float64)[
+        :, None
+    ]  # position of each sample in its window
     powers = np.arange(order + 1)
     smooth = np.sum(coef * pos**powers, axis=1)
     dcoef = coef[:, 1:] * powers[1:]
@@ -267,7 +286,13 @@ def episode_metrics(log: EpisodeLog) -> dict:
 
 def error_row(family: str, seed: int, policy: str, error: str) -> dict:
     """Row for a scenario that raised: it scores DS 0 and is a failure, and carries the message."""
-    return {"family": family, "seed": int(seed), "policy": policy, "status": "error", "error": error}
+    return {
+        "family": family,
+        "seed": int(seed),
+        "policy": policy,
+        "status": "error",
+        "error": error,
+    }
 
 
 # ----------------------------------------------------------------------------- per suite

@@ -106,7 +106,9 @@ class ExpertDriver(PlanDriver):
         from caps_rl.sim.expert import Expert  # lazy: keeps the registry importable on its own
 
         super().reset(scenario)
-        self.expert = Expert(**self.expert_kwargs)  # fresh per episode: no state leaks across scenarios
+        self.expert = Expert(
+            **self.expert_kwargs
+        )  # fresh per episode: no state leaks across scenarios
 
     def plan(self, scenario: Scenario) -> np.ndarray:
         return self.expert.plan(scenario)
@@ -135,7 +137,11 @@ def _advance_lane(scenario: Scenario, lane_index, route: list | None, position: 
 
 
 def lane_centre_plan(
-    scenario: Scenario, lane_index, route: list | None, speed: float, n: int = PLAN_STEPS,
+    scenario: Scenario,
+    lane_index,
+    route: list | None,
+    speed: float,
+    n: int = PLAN_STEPS,
     dt: float = PLAN_DT,
 ) -> np.ndarray:
     """World-frame plan ``[n, 4]`` along the centre of ``lane_index`` (and the lanes after it on the
@@ -190,7 +196,9 @@ class ConstantVelocityDriver(PlanDriver):
     def plan(self, scenario: Scenario) -> np.ndarray:
         lane = scenario.road.network.get_lane(self.lane_index)
         if lane.after_end(scenario.ego.position):
-            self.lane_index = _advance_lane(scenario, self.lane_index, self.route, scenario.ego.position)
+            self.lane_index = _advance_lane(
+                scenario, self.lane_index, self.route, scenario.ego.position
+            )
         plan_world = lane_centre_plan(scenario, self.lane_index, self.route, self.speed)
         x, y, heading, _ = _ego_pose(scenario)
         return world_to_ego(plan_world, x, y, heading)
@@ -249,7 +257,9 @@ class IDMDriver:
         sh.speed = float(ego.speed)
         sh.lane_index = ego.lane_index
         sh.lane = ego.lane
-        sh.crashed = False  # IDMVehicle.act returns nothing for crashed cars; we still want a command
+        sh.crashed = (
+            False  # IDMVehicle.act returns nothing for crashed cars; we still want a command
+        )
         sh.target_speed = float(scenario.speed_limit_mps(sh.target_lane_index))
 
     def act(self, scenario: Scenario) -> tuple[float, float]:
@@ -289,7 +299,9 @@ class PlannerDriver(PlanDriver):
 
     name = "checkpoint"
 
-    def __init__(self, checkpoint: str, replan_every: int = REPLAN_EVERY, device: str = "cpu") -> None:
+    def __init__(
+        self, checkpoint: str, replan_every: int = REPLAN_EVERY, device: str = "cpu"
+    ) -> None:
         from caps_rl.sim.scene import SceneRecorder
         from caps_rl.train.stage2 import load_planner
 
@@ -367,5 +379,7 @@ def make_driver(name: str, **kw: Any) -> Driver:
     if name != "checkpoint":
         ckpt = kw.pop("checkpoint", None)
         if ckpt:
-            raise ValueError(f"checkpoint={ckpt!r} given but policy={name!r} does not load checkpoints")
+            raise ValueError(
+                f"checkpoint={ckpt!r} given but policy={name!r} does not load checkpoints"
+            )
     return DRIVERS[name](**kw)

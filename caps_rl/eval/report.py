@@ -46,7 +46,9 @@ def select_specs(
         from caps_rl.eval.config import TRAIN_MIX_EPISODES, TRAIN_MIX_SEED
 
         n = TRAIN_MIX_EPISODES if episodes is None else episodes
-        specs = list(suite("train_mix", n_episodes=n, seed=TRAIN_MIX_SEED if seed is None else seed))
+        specs = list(
+            suite("train_mix", n_episodes=n, seed=TRAIN_MIX_SEED if seed is None else seed)
+        )
     else:
         specs = list(suite(suite_name))
     if families:
@@ -75,7 +77,9 @@ def format_table(result: Mapping, title: str = "") -> str:
     lines += [header, "-" * len(header)]
 
     def row(name: str, summary: Mapping) -> str:
-        return f"{name:<{width}}  " + "  ".join(f"{_fmt(summary.get(k), f):>{w}}" for k, _, f, w in cols)
+        return f"{name:<{width}}  " + "  ".join(
+            f"{_fmt(summary.get(k), f):>{w}}" for k, _, f, w in cols
+        )
 
     for fam, summary in result["families"].items():
         lines.append(row(fam, summary))
@@ -136,7 +140,11 @@ def evaluate(cfg, print_fn=print) -> dict:
     video_dir = _video_dir(cfg) if cfg.video else None
     t0 = time.perf_counter()
     rows = run_suite(
-        specs, cfg.policy, workers=cfg.workers, progress=cfg.progress, driver_kwargs=driver_kwargs,
+        specs,
+        cfg.policy,
+        workers=cfg.workers,
+        progress=cfg.progress,
+        driver_kwargs=driver_kwargs,
         video_dir=video_dir,
     )
     wall = time.perf_counter() - t0

@@ -18,7 +18,9 @@ import numpy as np
 DT = 0.1  # [s] control / simulation step
 PLAN_DT = 0.2  # [s] spacing of plan waypoints
 ACCEL_RANGE = (-8.0, 4.0)  # [m/s2] matches Scenario.ACCEL_RANGE
-STEER_MAX = 0.6  # [rad] matches Scenario.STEER_RANGE (pi/4 is violent; the 9 m right turn needs 0.52)
+STEER_MAX = (
+    0.6  # [rad] matches Scenario.STEER_RANGE (pi/4 is violent; the 9 m right turn needs 0.52)
+)
 VEHICLE_LENGTH = 5.0  # [m] highway_env Vehicle.LENGTH
 
 LOOKAHEAD_TIME = 0.45  # [s] lookahead distance grows with speed
@@ -151,7 +153,11 @@ class Tracker:
             raise ValueError(f"plan_world must be [T, 4] (x, y, heading, speed), got {plan.shape}")
         if not np.all(np.isfinite(plan)):
             raise ValueError("plan_world contains non-finite values")
-        if self._plan is None or plan.shape != self._plan.shape or not np.array_equal(plan, self._plan):
+        if (
+            self._plan is None
+            or plan.shape != self._plan.shape
+            or not np.array_equal(plan, self._plan)
+        ):
             self._plan = plan.copy()
             self._t = 0.0
             self._v0 = float(speed)
@@ -164,7 +170,12 @@ class Tracker:
         a_ff = (v_next - v_now) / self.dt
         err = v_now - speed
         self._integral = float(np.clip(self._integral + err * self.dt, -INTEGRAL_MAX, INTEGRAL_MAX))
-        a_cmd = a_ff + KP_SPEED * err + KI_SPEED * self._integral + KD_SPEED * (err - self._prev_err) / self.dt
+        a_cmd = (
+            a_ff
+            + KP_SPEED * err
+            + KI_SPEED * self._integral
+            + KD_SPEED * (err - self._prev_err) / self.dt
+        )
         self._prev_err = err
         if v_next >= 0.0:
             a_cmd = max(a_cmd, -max(speed, 0.0) / self.dt)  # never reverse when the plan does not
@@ -174,7 +185,9 @@ class Tracker:
         points, arc = self._path
         pos = np.array([x, y], dtype=np.float64)
         s, _ = project_on_polyline(points, arc, pos)
-        lookahead = float(np.clip(LOOKAHEAD_TIME * abs(speed) + LOOKAHEAD_MIN, LOOKAHEAD_MIN, LOOKAHEAD_MAX))
+        lookahead = float(
+            np.clip(LOOKAHEAD_TIME * abs(speed) + LOOKAHEAD_MIN, LOOKAHEAD_MIN, LOOKAHEAD_MAX)
+        )
         target = interpolate_polyline(points, arc, s + lookahead)
         self.last_lookahead_point = target
         d = target - pos

@@ -38,9 +38,13 @@ N_SIM = int(round(HORIZON_S / SIM_DT))  # 40 steps
 PLAN_DT = 0.2  # [s] plan waypoint spacing
 PLAN_STEPS = 15  # waypoints (t = 0.2 .. 3.0 s)
 PLAN_STRIDE = int(round(PLAN_DT / SIM_DT))
-PROJ_EVERY = 4  # forecasts are projected on the centrelines every 4 steps (0.4 s), then interpolated
+PROJ_EVERY = (
+    4  # forecasts are projected on the centrelines every 4 steps (0.4 s), then interpolated
+)
 _PROJ_T = np.arange(0, N_SIM + 1, PROJ_EVERY)  # the projected steps
-_PROJ_LO = np.minimum(np.arange(N_SIM + 1) // PROJ_EVERY, len(_PROJ_T) - 1)  # every step: the one before
+_PROJ_LO = np.minimum(
+    np.arange(N_SIM + 1) // PROJ_EVERY, len(_PROJ_T) - 1
+)  # every step: the one before
 _PROJ_HI = np.minimum(_PROJ_LO + 1, len(_PROJ_T) - 1)  # ... and after, with weights
 _PROJ_W_HI = (np.arange(N_SIM + 1) % PROJ_EVERY) / PROJ_EVERY
 _PROJ_W_LO = 1 - _PROJ_W_HI
@@ -54,7 +58,9 @@ KEEP_BLEND_TIME = 1.5  # [s] blend back to the current centreline
 BLEND_MIN = 8.0  # [m] shortest blend length
 BRANCH_DS = 1.0  # [m] sampling of branch centrelines
 BRANCH_LENGTH = 200.0  # [m] centreline length ahead of the ego
-_STATIONS = BRANCH_DS * np.arange(int(round(BRANCH_LENGTH / BRANCH_DS)) + 1)  # [m] centreline samples [K]
+_STATIONS = BRANCH_DS * np.arange(
+    int(round(BRANCH_LENGTH / BRANCH_DS)) + 1
+)  # [m] centreline samples [K]
 SEQ_BACK = 60.0  # [m] cached lane sequences start this far before their first lane (straight)
 PROJ_STRIDE = 4  # project on every 4th centreline sample (4 m), then refine on its tangent
 CORRIDOR_MARGIN = 0.3  # [m] lateral margin of the IDM corridor (beyond the two half widths)
@@ -77,10 +83,16 @@ CURVE_DECEL = 2.0  # [m/s2] deceleration assumed when slowing for a curve or a l
 AGENT_BRAKE_MIN = 0.5  # [m/s2] leaders braking harder than this are forecast to keep braking
 AGENT_ACCEL_MIN = 0.5  # [m/s2] agents accelerating harder than this keep accelerating ...
 AGENT_ACCEL_S = 2.0  # [s] ... for at most this long (and up to their target speed)
-GIVE_WAY_FACTOR = 1.5  # [-] a braking agent that can stop at its lane end braking < this x its decel does
+GIVE_WAY_FACTOR = (
+    1.5  # [-] a braking agent that can stop at its lane end braking < this x its decel does
+)
 GIVE_WAY_MIN_ROOM = 5.0  # [m] ... unless it is already this close to its lane end (it goes on)
-SIDE_MERGE_DH = 0.2  # [rad] a lane joining the ego's path this much more sharply than the ego's is a side road
-GIVE_WAY_TIME_S = 2.0  # [s] side-road traffic gives way to an ego this close (in time) to the merge node
+SIDE_MERGE_DH = (
+    0.2  # [rad] a lane joining the ego's path this much more sharply than the ego's is a side road
+)
+GIVE_WAY_TIME_S = (
+    2.0  # [s] side-road traffic gives way to an ego this close (in time) to the merge node
+)
 DEFAULT_LIMIT = 20.0  # [m/s] speed limit of a lane without one
 
 # -- scoring ----------------------------------------------------------------------------------
@@ -103,9 +115,13 @@ CROSSING_COS = 0.85  # [-] agents heading more than ~32 deg off the path cross i
 MARGIN_LON = 0.5  # [m] the ego's footprint is this much longer at each end in the collision check
 MARGIN_LAT = 0.25  # [m] ... and this much wider on each side (tracking error, forecast error)
 YIELD_MARGIN = 2.0  # [m] the yield proposal stops this far before a crossing conflict
-JUNCTION_MARGIN = 1.0  # [m] ... and with its nose this far before the junction node beyond which it lies
+JUNCTION_MARGIN = (
+    1.0  # [m] ... and with its nose this far before the junction node beyond which it lies
+)
 ZONE_MIN_SPEED = 1.0  # [m/s] slower than this inside a conflict zone counts as blocking it
-COMMIT_S = 1.0  # [s] a conflict zone within ego length + this x speed ahead is one the ego is entering
+COMMIT_S = (
+    1.0  # [s] a conflict zone within ego length + this x speed ahead is one the ego is entering
+)
 COMMIT_SPEED = 2.0  # [m/s] ... when it moves faster than this
 CROSS_AFTER_STEPS = 6  # [steps] crossing agents must pass >= 0.6 s after the ego
 CROSS_BEFORE_STEPS = 3  # [steps] ... or >= 0.3 s before it
@@ -218,7 +234,11 @@ class _NetworkCache:
                 d = np.linalg.norm(ends[:, None, :] - starts[None, :, :], axis=-1)  # [here, there]
                 i = 0 if i is None else i
                 for j in range(len(there)):
-                    if d[i, j] <= d[i].min() + 0.5 and d[i, j] <= d[:, j].min() + 0.5 and d[i, j] < 8.0:
+                    if (
+                        d[i, j] <= d[i].min() + 0.5
+                        and d[i, j] <= d[:, j].min() + 0.5
+                        and d[i, j] < 8.0
+                    ):
                         succ.append(j)
             self.successors[key] = succ
         return succ
@@ -275,7 +295,9 @@ def _sequence_tail(cache: _NetworkCache, lanes, prev_end: np.ndarray) -> list[np
         s_start = lane.local_coordinates(prev_end)[0]
         if s_start > 0.5:  # overlapping lanes: skip the part already covered
             s_start = min(s_start, lane.length)
-            pts = np.vstack([lane.position(s_start, 0.0)[None], pts[_lane_s_samples(lane, len(pts)) > s_start]])
+            pts = np.vstack(
+                [lane.position(s_start, 0.0)[None], pts[_lane_s_samples(lane, len(pts)) > s_start]]
+            )
         chunks.append(pts)
         prev_end = pts[-1]
     return chunks
@@ -348,7 +370,9 @@ def _agent_path(cache: _NetworkCache, lanes: tuple, s0: float, s: np.ndarray):
         seg0 = np.sqrt(dx * dx + dy * dy)
         if seg0 > 1e-6:
             arc = np.concatenate(([0.0, seg0], path["seg"][m:])).cumsum()
-            end_dir = path["end_dir"] if len(x) - m >= 2 else _end_dir(np.array([x[m], y[m]]), start)
+            end_dir = (
+                path["end_dir"] if len(x) - m >= 2 else _end_dir(np.array([x[m], y[m]]), start)
+            )
             x, y = np.concatenate(([start[0]], x[m:])), np.concatenate(([start[1]], y[m:]))
             seg_h = np.concatenate(([np.arctan2(dy, dx)], path["seg_h"][m:]))
             return _along_xy(x, y, arc, end_dir, s), _seg_value(seg_h, arc, s)
@@ -424,12 +448,42 @@ def _idm_rollout(v0: float, wall, a_hi, path_d, inv_v_des, agents=None):
     table = np.stack([path_d, inv_v_des], axis=-1).reshape(-1, 2)  # [P*K, 2]: one gather a step
     row_k = np.arange(n_p) * n_k
     # the model's constants as [P] vectors: numpy takes array operands faster than Python scalars
-    consts = np.array([
-        0.0, 1.0, 0.1, A_MAX, -B_COMFORT, IDM_S0, IDM_HEADWAY, 1.0 / (2.0 * np.sqrt(A_MAX * B_COMFORT)),
-        -0.5, B_COMFORT, 1 / B_COMFORT, -1.0 / SIM_DT, -B_MAX, SIM_DT, 0.5 * SIM_DT,
-    ])
-    (zero, one, gap_min, a_max, free_min, jam, headway, inv_2sab,
-     cah, b_comf, inv_b_comf, stop, b_max, dt, half_dt) = np.repeat(consts[:, None], n_p, axis=1)
+    consts = np.array(
+        [
+            0.0,
+            1.0,
+            0.1,
+            A_MAX,
+            -B_COMFORT,
+            IDM_S0,
+            IDM_HEADWAY,
+            1.0 / (2.0 * np.sqrt(A_MAX * B_COMFORT)),
+            -0.5,
+            B_COMFORT,
+            1 / B_COMFORT,
+            -1.0 / SIM_DT,
+            -B_MAX,
+            SIM_DT,
+            0.5 * SIM_DT,
+        ]
+    )
+    (
+        zero,
+        one,
+        gap_min,
+        a_max,
+        free_min,
+        jam,
+        headway,
+        inv_2sab,
+        cah,
+        b_comf,
+        inv_b_comf,
+        stop,
+        b_max,
+        dt,
+        half_dt,
+    ) = np.repeat(consts[:, None], n_p, axis=1)
     s_e = np.zeros((N_SIM + 1, n_p))
     v_e = np.zeros((N_SIM + 1, n_p))
     v_e[0] = v0
@@ -457,8 +511,12 @@ def _idm_rollout(v0: float, wall, a_hi, path_d, inv_v_des, agents=None):
         # ACC model (Kesting et al. 2010, coolness 1): no over-braking where the constant-
         # acceleration heuristic (leader at constant speed) finds the situation uncritical
         a_cah = np.maximum(dv, zero) ** 2 * (cah * inv_gap)
-        acc = np.where(a_idm >= a_cah, a_idm, a_cah + b_comf * np.tanh((a_idm - a_cah) * inv_b_comf))
-        acc = np.maximum(np.minimum(acc, a_hi), np.maximum(v * stop, b_max), out=a_e[t])  # never reverse
+        acc = np.where(
+            a_idm >= a_cah, a_idm, a_cah + b_comf * np.tanh((a_idm - a_cah) * inv_b_comf)
+        )
+        acc = np.maximum(
+            np.minimum(acc, a_hi), np.maximum(v * stop, b_max), out=a_e[t]
+        )  # never reverse
         v_next = np.add(v, acc * dt, out=v_e[t + 1])
         np.add(s, (v + v_next) * half_dt, out=s_e[t + 1])
     return s_e.T, v_e.T, a_e.T, gap_t.T, dv_t.T
@@ -560,13 +618,25 @@ class Expert:
                 n_in[t] = n_in.get(t, 0) + 1
         all_ends = [arc_first[-1]] + ends
         junctions = [
-            all_ends[i] for i, li in enumerate(lanes[:-1])
+            all_ends[i]
+            for i, li in enumerate(lanes[:-1])
             if len(net.graph.get(li[1], {})) > 1 or n_in.get(li[1], 0) > 1
         ]
-        seq = dict(pts=pts, x=pts[:, 0].copy(), y=pts[:, 1].copy(), end_dir=_end_dir(pts[-1], pts[-2]),
-                   arc=arc, s_first=s_first, arc_first=arc_first, ends=np.array(all_ends),
-                   limits=limits, dead=dead, lanes={tuple(li) for li in lanes}, junctions=np.array(junctions),
-                   lane_list=[tuple(li) for li in lanes])
+        seq = dict(
+            pts=pts,
+            x=pts[:, 0].copy(),
+            y=pts[:, 1].copy(),
+            end_dir=_end_dir(pts[-1], pts[-2]),
+            arc=arc,
+            s_first=s_first,
+            arc_first=arc_first,
+            ends=np.array(all_ends),
+            limits=limits,
+            dead=dead,
+            lanes={tuple(li) for li in lanes},
+            junctions=np.array(junctions),
+            lane_list=[tuple(li) for li in lanes],
+        )
         cache.points[key] = seq
         return seq
 
@@ -585,7 +655,9 @@ class Expert:
         self._a0 = a0
         ahead = seq["junctions"] - a0
         ahead = ahead[ahead > -0.5]
-        self._junction = float(ahead[0]) if ahead.size else np.inf  # station of the next junction node
+        self._junction = (
+            float(ahead[0]) if ahead.size else np.inf
+        )  # station of the next junction node
         return xy, dead, seq["limits"][which]
 
     @staticmethod
@@ -598,10 +670,15 @@ class Expert:
         for o in scenario.others:
             if o.speed >= BLOCKED_SPEED or not getattr(o, "solid", True):
                 continue
-            if abs(o.position[0] - ego.position[0]) + abs(o.position[1] - ego.position[1]) > 2 * reach:
+            if (
+                abs(o.position[0] - ego.position[0]) + abs(o.position[1] - ego.position[1])
+                > 2 * reach
+            ):
                 continue
             s, lat = lane.local_coordinates(o.position)
-            if 0.0 < s - s_ego < reach and abs(lat) < 0.5 * lane.width_at(s) + 0.5 * float(getattr(o, "WIDTH", 2.0)):
+            if 0.0 < s - s_ego < reach and abs(lat) < 0.5 * lane.width_at(s) + 0.5 * float(
+                getattr(o, "WIDTH", 2.0)
+            ):
                 return True
         return False
 
@@ -616,7 +693,11 @@ class Expert:
             if not (0.0 <= end - a0 <= max(v0, 1.0) * GIVE_WAY_TIME_S):
                 continue
             la, lb = net.get_lane(a), net.get_lane(b)
-            out[a[1]] = (a, b, abs(float(wrap_angle(lb.heading_at(0.0) - la.heading_at(la.length)))))
+            out[a[1]] = (
+                a,
+                b,
+                abs(float(wrap_angle(lb.heading_at(0.0) - la.heading_at(la.length)))),
+            )
         return out
 
     @staticmethod
@@ -649,7 +730,8 @@ class Expert:
             if o is not ego
             and getattr(o, "solid", True)
             and getattr(o, "collidable", True)
-            and abs(o.position[0] - ego.position[0]) + abs(o.position[1] - ego.position[1]) < FORECAST_RADIUS
+            and abs(o.position[0] - ego.position[0]) + abs(o.position[1] - ego.position[1])
+            < FORECAST_RADIUS
         ]
         n_a, n_t = len(objs), len(times)
         xy = np.empty((n_a, n_t, 2))
@@ -684,9 +766,13 @@ class Expert:
             # accelerating agent keeps accelerating for a while; anybody else keeps its speed
             own = o.lane
             own_s, own_lat = own.local_coordinates(o.position)
-            leader = tuple(o.lane_index) == ego_lane and (
-                own_s if own is ego_lane_obj else ego_lane_obj.local_coordinates(o.position)[0]
-            ) > s_ego
+            leader = (
+                tuple(o.lane_index) == ego_lane
+                and (
+                    own_s if own is ego_lane_obj else ego_lane_obj.local_coordinates(o.position)[0]
+                )
+                > s_ego
+            )
             room = own.length - own_s - 0.5 * length[a]
             # (only agents without priority over the ego give way: highway-env lane priorities)
             gives_way = (
@@ -728,7 +814,9 @@ class Expert:
             lane_sets[a].update((tuple(o.lane_index), tuple(index)))
             lat[a] = lat0 * decay
             drifts[a] = True
-            if type(lane).__name__ == "StraightLane" and s0 + s_t[-1] <= lane.length + 5.0:  # fast path
+            if (
+                type(lane).__name__ == "StraightLane" and s0 + s_t[-1] <= lane.length + 5.0
+            ):  # fast path
                 straight[a] = True
                 station[a] = s0 + s_t
                 frame[a] = lane.start, lane.direction, lane.direction_lateral
@@ -758,7 +846,9 @@ class Expert:
         # straight lanes: start + station x direction + lateral offset x lateral direction
         f = frame[straight, None]  # [M, 1, 3, 2]
         xy[straight] = (
-            f[..., 0, :] + station[straight][..., None] * f[..., 1, :] + lat[straight][..., None] * f[..., 2, :]
+            f[..., 0, :]
+            + station[straight][..., None] * f[..., 1, :]
+            + lat[straight][..., None] * f[..., 2, :]
         )
         # heading while drifting back to the centre, and the true heading now
         heading[drifts] += np.arctan2(-lat[drifts] / LANE_TAU, np.maximum(speed[drifts], 1.0))
@@ -781,7 +871,10 @@ class Expert:
             return (index[1], nexts[0])
         lane = net.get_lane(index)
         h_end = lane.heading_at(lane.length)
-        best = min(nexts, key=lambda n: abs(wrap_angle(net.get_lane((index[1], n, 0)).heading_at(0.0) - h_end)))
+        best = min(
+            nexts,
+            key=lambda n: abs(wrap_angle(net.get_lane((index[1], n, 0)).heading_at(0.0) - h_end)),
+        )
         return (index[1], best)
 
     # -- main ---------------------------------------------------------------------------------
@@ -811,8 +904,10 @@ class Expert:
             reach = (1, 2) if self._lane_blocked(scenario, cur_index, v0) else (1,)
             for n_over in reach:
                 for j in (cur_id - n_over, cur_id + n_over):
-                    if 0 <= j < len(costs[k]) and np.isfinite(costs[k][j]) and (
-                        costs[k][j] <= cur_cost or not np.isfinite(cur_cost)
+                    if (
+                        0 <= j < len(costs[k])
+                        and np.isfinite(costs[k][j])
+                        and (costs[k][j] <= cur_cost or not np.isfinite(cur_cost))
                     ):
                         targets.append(j)
         n_l = len(targets)
@@ -839,12 +934,18 @@ class Expert:
         # allowed speed from the limit and the curvature, previewed with a comfortable deceleration
         v_cap = np.minimum(limits, np.sqrt(A_LAT_MAX / np.maximum(np.abs(curv), 1e-4)))
         v2 = v_cap**2 + 2 * CURVE_DECEL * s_grid
-        v_allow = np.sqrt(np.maximum(np.minimum.accumulate(v2[:, ::-1], axis=1)[:, ::-1] - 2 * CURVE_DECEL * s_grid, 0.0))
+        v_allow = np.sqrt(
+            np.maximum(
+                np.minimum.accumulate(v2[:, ::-1], axis=1)[:, ::-1] - 2 * CURVE_DECEL * s_grid, 0.0
+            )
+        )
 
         # 2. forecasts, projected on every target centreline (Frenet: station, lateral offset)
         seq0 = self._sequence(scenario, cache, roads, costs, k, cur_index)
         through = self._through_nodes(cache, seq0, self._a0_cur, v0)
-        objs, a_xy, a_head, a_speed, a_len, a_wid, a_lanes = self._forecast(scenario, cache, times, through)
+        objs, a_xy, a_head, a_speed, a_len, a_wid, a_lanes = self._forecast(
+            scenario, cache, times, through
+        )
         n_a = len(objs)
         if n_a:
             coarse = cent[:, ::PROJ_STRIDE]  # [L, Kc, 2]
@@ -854,7 +955,9 @@ class Expert:
             flat_c = coarse.reshape(-1, 2)
             d2 = 2.0 * pxy.reshape(-1, 2) @ flat_c.T
             d2 = np.subtract((flat_c**2).sum(-1), d2, out=d2)  # [A*Tp, L*Kc] (+|p|^2)
-            kc = d2.reshape(n_a, len(_PROJ_T), n_l, n_c).argmin(axis=-1).transpose(2, 0, 1)  # [L, A, Tp]
+            kc = (
+                d2.reshape(n_a, len(_PROJ_T), n_l, n_c).argmin(axis=-1).transpose(2, 0, 1)
+            )  # [L, A, Tp]
             kf = np.minimum(kc * PROJ_STRIDE, n_k - 1)
             li_idx = np.arange(n_l)[:, None, None]
             hb = c_head[li_idx, kf]
@@ -874,31 +977,57 @@ class Expert:
             a_vs = a_speed[None] * cos_phi  # speed along the centreline
             # agents whose lanes join a target centreline's lanes merge into the ego's path (they
             # will follow or lead it); the others that move across it at an angle cross it
-            ego_lanes = [self._sequence(scenario, cache, roads, costs, k, (*roads[k], j))["lanes"] for j in targets]
-            shares = np.array([[not el.isdisjoint(al) for al in a_lanes] for el in ego_lanes])  # [L, A]
-            angled = (cphi < CROSSING_COS) & (a_speed[None] > STOPPED_SPEED)  # moving at an angle to the path
+            ego_lanes = [
+                self._sequence(scenario, cache, roads, costs, k, (*roads[k], j))["lanes"]
+                for j in targets
+            ]
+            shares = np.array(
+                [[not el.isdisjoint(al) for al in a_lanes] for el in ego_lanes]
+            )  # [L, A]
+            angled = (cphi < CROSSING_COS) & (
+                a_speed[None] > STOPPED_SPEED
+            )  # moving at an angle to the path
             crossing = angled & ~shares[:, :, None]
             # agents in the ego's lane (or one leading into it) now: their following is their business
             ego_index = tuple(scenario.ego.lane_index)
-            in_ego_lane = np.array([
-                ego_index in al or any(ego_index[:2] == li[:2] or ego_index[0] == li[1] for li in al if li[2] == ego_index[2])
-                for al in a_lanes
-            ])
+            in_ego_lane = np.array(
+                [
+                    ego_index in al
+                    or any(
+                        ego_index[:2] == li[:2] or ego_index[0] == li[1]
+                        for li in al
+                        if li[2] == ego_index[2]
+                    )
+                    for al in a_lanes
+                ]
+            )
             s_reach = v0 * HORIZON_S + 0.5 * A_MAX * HORIZON_S**2 + RELEVANT_AHEAD
             relevant = (np.abs(a_lat) < RELEVANT_LAT) & (a_s > -RELEVANT_BEHIND) & (a_s < s_reach)
             # an agent overlapping the ego now (a crash in progress) cannot be avoided: ignore it
             overlap_now = _boxes_overlap(
-                a_s[..., 0], a_lat[..., 0] - np.array(d0s)[:, None], np.array(e0s)[:, None], phi[..., 0],
-                ego_len / 2, ego_wid / 2, a_len[None] / 2, a_wid[None] / 2,
+                a_s[..., 0],
+                a_lat[..., 0] - np.array(d0s)[:, None],
+                np.array(e0s)[:, None],
+                phi[..., 0],
+                ego_len / 2,
+                ego_wid / 2,
+                a_len[None] / 2,
+                a_wid[None] / 2,
             )  # [L, A]
             relevant &= ~overlap_now[:, :, None]
             # keep the agents that matter to some centreline (cheaper loops below)
             keep = np.flatnonzero(relevant.any(axis=(0, 2)))
             if len(keep) < n_a:
                 a_s, a_lat, a_vs, ext_s, ext_l, relevant, crossing, kr, phi, angled = (
-                    x[:, keep] for x in (a_s, a_lat, a_vs, ext_s, ext_l, relevant, crossing, kr, phi, angled)
+                    x[:, keep]
+                    for x in (a_s, a_lat, a_vs, ext_s, ext_l, relevant, crossing, kr, phi, angled)
                 )
-                a_speed, a_len, a_wid, in_ego_lane = a_speed[keep], a_len[keep], a_wid[keep], in_ego_lane[keep]
+                a_speed, a_len, a_wid, in_ego_lane = (
+                    a_speed[keep],
+                    a_len[keep],
+                    a_wid[keep],
+                    in_ego_lane[keep],
+                )
                 n_a = len(keep)
         # the ego's lane is blocked: a slow or static object ahead in it within reach
         cur_blocked = False
@@ -907,7 +1036,9 @@ class Expert:
         # an agent that crosses or merges at an angle, at any time of the horizon (no stopping there)
         zone = np.zeros((n_l, n_k), bool)
         if n_a:
-            on_path = angled & relevant & (np.abs(a_lat) < ext_l + ego_wid / 2 + CORRIDOR_MARGIN)  # [L, A, T]
+            on_path = (
+                angled & relevant & (np.abs(a_lat) < ext_l + ego_wid / 2 + CORRIDOR_MARGIN)
+            )  # [L, A, T]
             il, ia_, it = np.nonzero(on_path)
             if il.size:
                 lo = np.floor((a_s[il, ia_, it] - ext_s[il, ia_, it] - ego_len / 2) / BRANCH_DS)
@@ -930,7 +1061,9 @@ class Expert:
             if j == cur_id:
                 blends = [(KEEP_BLEND_TIME, False)]
             else:
-                blends = [(LANE_CHANGE_TIME, False)] + ([(EVASIVE_CHANGE_TIME, True)] if cur_blocked else [])
+                blends = [(LANE_CHANGE_TIME, False)] + (
+                    [(EVASIVE_CHANGE_TIME, True)] if cur_blocked else []
+                )
             n_over = abs(j - cur_id)
             for tb, evasive in blends:
                 length = max(BLEND_MIN, v0 * tb) * (1.0 if n_over <= 1 else DOUBLE_CHANGE_STRETCH)
@@ -950,7 +1083,9 @@ class Expert:
         fr = np.array(SPEED_FRACTIONS)
         # a yield proposal (stop before the first crossing conflict) when there is one
         n_yield = int(np.isfinite(yield_s))
-        p_branch = np.concatenate([np.repeat(np.arange(n_b), len(fr)), [0] * n_yield, [0]]).astype(np.intp)
+        p_branch = np.concatenate([np.repeat(np.arange(n_b), len(fr)), [0] * n_yield, [0]]).astype(
+            np.intp
+        )
         p_frac = np.concatenate([np.tile(fr, n_b), [1.0] * n_yield, [0.0]])
         p_emerg = np.zeros(len(p_branch), bool)
         p_emerg[-1] = True
@@ -983,7 +1118,9 @@ class Expert:
             P_half = np.where(np.abs(P_lat - d_there) < P_half, P_half, -1.0)
         a_hi = np.where(p_emerg, -B_EMERGENCY, A_MAX)  # the emergency stop brakes at B_EMERGENCY
         agents = (P_s, P_s - P_exts - ego_len / 2, P_lat, P_half, P_vs) if n_a else None
-        s_e, v_e, a_e, gap_t, dv_t = _idm_rollout(v0, wall, a_hi, pd, 1.0 / np.maximum(v_des_tab, 0.1), agents)
+        s_e, v_e, a_e, gap_t, dv_t = _idm_rollout(
+            v0, wall, a_hi, pd, 1.0 / np.maximum(v_des_tab, 0.1), agents
+        )
 
         # 4. scoring
         ke = np.minimum(np.rint(s_e / BRANCH_DS).astype(np.intp), n_k - 1)  # [P, T]
@@ -999,20 +1136,30 @@ class Expert:
             abs_dl = np.abs(dl_)
             reach_l = P_extl + e_ext_l[:, None, :]  # lateral distance of the footprints touching
             # footprints overlap: bounding boxes in the Frenet frame, then exact oriented boxes
-            cand = (np.abs(ds_) < P_exts + e_ext_s[:, None, :] + MARGIN_LON) & (abs_dl < reach_l + MARGIN_LAT)
+            cand = (np.abs(ds_) < P_exts + e_ext_s[:, None, :] + MARGIN_LON) & (
+                abs_dl < reach_l + MARGIN_LAT
+            )
             cand &= P_rel
             fault = np.zeros_like(cand)  # [P, A, T]
             ip, ia, it = np.nonzero(cand)
             if ip.size:
                 hit = np.zeros_like(cand)
                 hit[ip, ia, it] = _boxes_overlap(
-                    ds_[ip, ia, it], dl_[ip, ia, it], psi[ip, it], phi[p_lane[ip], ia, it],
-                    ego_len / 2 + MARGIN_LON, ego_wid / 2 + MARGIN_LAT, a_len[ia] / 2, a_wid[ia] / 2,
+                    ds_[ip, ia, it],
+                    dl_[ip, ia, it],
+                    psi[ip, it],
+                    phi[p_lane[ip], ia, it],
+                    ego_len / 2 + MARGIN_LON,
+                    ego_wid / 2 + MARGIN_LAT,
+                    a_len[ia] / 2,
+                    a_wid[ia] / 2,
                 )
                 # at fault unless hit from behind by an agent moving along the ego's path (crossing
                 # traffic always counts; cutting in front of traffic is judged below), judged at
                 # first contact (a forecast agent drives on through the ego afterwards)
-                first_hit = np.argmax(hit, axis=2).ravel() + (N_SIM + 1) * np.arange(n_p * n_a)  # flat
+                first_hit = np.argmax(hit, axis=2).ravel() + (N_SIM + 1) * np.arange(
+                    n_p * n_a
+                )  # flat
                 rear_first = (ds_.take(first_hit) < -0.5 * ego_len) & ~P_cross.take(first_hit)
                 fault = hit & ~rear_first.reshape(n_p, n_a, 1)
             any_t = fault.any(axis=1)  # [P, T]
@@ -1024,8 +1171,12 @@ class Expert:
                 moving = (v_e > STOPPED_SPEED)[:, None, :]
                 for shift in (CROSS_AFTER_STEPS, -CROSS_BEFORE_STEPS):
                     ts = np.clip(t_idx + shift, 0, N_SIM)
-                    near = (np.abs(P_s[:, :, ts] - s_e[:, None, :]) < P_exts[:, :, ts] + e_ext_s[:, None, :]) & (
-                        np.abs(P_lat[:, :, ts] - d_e[:, None, :]) < P_extl[:, :, ts] + e_ext_l[:, None, :]
+                    near = (
+                        np.abs(P_s[:, :, ts] - s_e[:, None, :])
+                        < P_exts[:, :, ts] + e_ext_s[:, None, :]
+                    ) & (
+                        np.abs(P_lat[:, :, ts] - d_e[:, None, :])
+                        < P_extl[:, :, ts] + e_ext_l[:, None, :]
                     )
                     buffered = near & cross[:, :, ts] & moving
                     any_t |= buffered.any(axis=1)
@@ -1039,15 +1190,25 @@ class Expert:
                 gap_f = np.maximum(-ds_ - P_exts - e_ext_s[:, None, :], 0.1)
                 closing = np.maximum(P_vs - v_e[:, None, :], 0.0)
                 # a mandatory lane change toward the route before the ego's lane ends may ask more
-                urgent = np.isfinite(dead[0]) and dead[0] < max(URGENT_DEAD_END_M, URGENT_DEAD_END_S * v0)
-                b_follow = np.where(urgent & (tgt_route_gain > 0), B_FOLLOWER_URGENT, B_FOLLOWER)[:, None, None]
+                urgent = np.isfinite(dead[0]) and dead[0] < max(
+                    URGENT_DEAD_END_M, URGENT_DEAD_END_S * v0
+                )
+                b_follow = np.where(urgent & (tgt_route_gain > 0), B_FOLLOWER_URGENT, B_FOLLOWER)[
+                    :, None, None
+                ]
                 cut = behind & ((closing**2 > 2.0 * b_follow * gap_f) | (gap_f < FOLLOWER_GAP))
                 any_t |= cut.any(axis=1)
                 if self.keep_debug:
                     fault = fault | cut
             if self.keep_debug:
                 self._fault_agents = [
-                    sorted({scenario.agent_id(objs[keep[a]]) for a in np.flatnonzero(fault[p].any(axis=1))}) for p in range(n_p)
+                    sorted(
+                        {
+                            scenario.agent_id(objs[keep[a]])
+                            for a in np.flatnonzero(fault[p].any(axis=1))
+                        }
+                    )
+                    for p in range(n_p)
                 ]
             first = np.argmax(any_t, axis=1)
             collide_t = np.where(any_t.any(axis=1), first * SIM_DT, np.inf)
@@ -1059,7 +1220,9 @@ class Expert:
         stuck = in_zone & slow
         stuck[:, 0] = False  # where it is now is not a choice any more
         stuck_t = np.where(stuck.any(axis=1), np.argmax(stuck, axis=1) * SIM_DT, np.inf)
-        collide_t = np.where(~np.isfinite(collide_t), np.where(np.isfinite(stuck_t), HORIZON_S, np.inf), collide_t)
+        collide_t = np.where(
+            ~np.isfinite(collide_t), np.where(np.isfinite(stuck_t), HORIZON_S, np.inf), collide_t
+        )
         ok = ~np.isfinite(collide_t)  # multiplicative: no at-fault collision, stays drivable
 
         progress = s_e[:, -1]
@@ -1067,7 +1230,9 @@ class Expert:
         prog_score = progress / best_prog if best_prog > 5.0 else np.ones(n_p)
         n_ttc = int(round(TTC_HORIZON_S / SIM_DT))
         dv_w = dv_t[:, :n_ttc]
-        ttc = np.where(dv_w > 0.1, np.maximum(gap_t[:, :n_ttc], 0.0) / np.maximum(dv_w, 0.1), np.inf)
+        ttc = np.where(
+            dv_w > 0.1, np.maximum(gap_t[:, :n_ttc], 0.0) / np.maximum(dv_w, 0.1), np.inf
+        )
         ttc_score = np.clip(ttc.min(axis=1) / TTC_GOOD, 0.0, 1.0)
         n_plan = PLAN_STEPS * PLAN_STRIDE
         comfort = (np.abs(a_e[:, :n_plan]).max(axis=1) <= COMFORT_ACCEL).astype(float)
@@ -1080,12 +1245,16 @@ class Expert:
         w_route = W_ROUTE
         if cur_cost > 0 and np.isfinite(dead[0]):
             d_urgent = max(ROUTE_URGENT_M, ROUTE_URGENT_S * v0)
-            w_route = W_ROUTE * (1.0 + ROUTE_URGENCY_GAIN * float(np.clip(1.0 - dead[0] / d_urgent, 0.0, 1.0)))
+            w_route = W_ROUTE * (
+                1.0 + ROUTE_URGENCY_GAIN * float(np.clip(1.0 - dead[0] / d_urgent, 0.0, 1.0))
+            )
         bonus = np.zeros(n_p)
         if self._prev_target is not None and self._prev_target[:2] == roads[k]:
             bonus = np.where(target_ids == self._prev_target[2], HYSTERESIS_BONUS, 0.0)
         if self._prev_frac is not None:  # keep the speed class too (no go / stop dithering)
-            same = np.abs(p_frac - self._prev_frac) <= 1e-8 + 1e-5 * abs(self._prev_frac)  # = np.isclose
+            same = np.abs(p_frac - self._prev_frac) <= 1e-8 + 1e-5 * abs(
+                self._prev_frac
+            )  # = np.isclose
             bonus = bonus + np.where(same & ~p_emerg, SPEED_HYSTERESIS_BONUS, 0.0)
         score = (
             W_PROGRESS * prog_score
@@ -1099,7 +1268,9 @@ class Expert:
         # committed: going through a conflict zone now (it starts within reach of the ego's nose);
         # stopping there would block the crossing traffic, so going on is the only way out
         reach = int(min(n_k - 1, (ego_len + v0 * COMMIT_S) / BRANCH_DS))
-        committed = self._prev_frac is not None and v0 > COMMIT_SPEED and bool(zone[0, : reach + 1].any())
+        committed = (
+            self._prev_frac is not None and v0 > COMMIT_SPEED and bool(zone[0, : reach + 1].any())
+        )
         if ok.any():
             best = int(np.argmax(np.where(ok, score, -np.inf)))
         elif committed:  # every proposal collides: the fastest way through
@@ -1118,7 +1289,13 @@ class Expert:
         dl = branch_d[b, k0] * (1 - w) + branch_d[b, k0 + 1] * w
         ddl = branch_dd[b, k0] * (1 - w) + branch_dd[b, k0 + 1] * w
         plan_world = np.stack(
-            [c_xy[:, 0] - np.sin(ch) * dl, c_xy[:, 1] + np.cos(ch) * dl, ch + np.arctan(ddl), v_e[best, idx]], -1
+            [
+                c_xy[:, 0] - np.sin(ch) * dl,
+                c_xy[:, 1] + np.cos(ch) * dl,
+                ch + np.arctan(ddl),
+                v_e[best, idx],
+            ],
+            -1,
         )
         plan = world_to_ego(plan_world, x0, y0, h0)
 
@@ -1134,9 +1311,21 @@ class Expert:
         self._prev_target = (*roads[k], target_id)
         self._prev_frac = None if p_emerg[best] or p_yield[best] else float(p_frac[best])
         self.debug = dict(
-            targets=targets, p_branch=p_branch, p_frac=p_frac, p_lane=p_lane, score=score, collide_t=collide_t,
-            prog=prog_score, ttc=ttc_score, comfort=comfort, route=route_score, best=best,
-            a_min=a_e[:, :n_plan].min(axis=1), s_end=s_e[:, -1], v_end=v_e[:, -1], blocked=cur_blocked,
+            targets=targets,
+            p_branch=p_branch,
+            p_frac=p_frac,
+            p_lane=p_lane,
+            score=score,
+            collide_t=collide_t,
+            prog=prog_score,
+            ttc=ttc_score,
+            comfort=comfort,
+            route=route_score,
+            best=best,
+            a_min=a_e[:, :n_plan].min(axis=1),
+            s_end=s_e[:, -1],
+            v_end=v_e[:, -1],
+            blocked=cur_blocked,
             yield_s=yield_s,
         )
         return plan

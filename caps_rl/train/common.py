@@ -26,8 +26,14 @@ class StageRunConfig:
     def __post_init__(self) -> None:
         for name in ("steps", "batch_size"):
             value = getattr(self, name)
-            if not isinstance(value, int) or isinstance(value, bool) or value < (0 if name == "steps" else 1):
-                raise ValueError(f"{name} must be an int >= {0 if name == 'steps' else 1}, got {value!r}")
+            if (
+                not isinstance(value, int)
+                or isinstance(value, bool)
+                or value < (0 if name == "steps" else 1)
+            ):
+                raise ValueError(
+                    f"{name} must be an int >= {0 if name == 'steps' else 1}, got {value!r}"
+                )
         for name in ("lr", "weight_decay", "grad_clip"):
             value = getattr(self, name)
             if not isinstance(value, (int, float)) or isinstance(value, bool) or value < 0:
@@ -58,7 +64,9 @@ def make_optimizer(model: torch.nn.Module, cfg: StageRunConfig) -> torch.optim.O
     return torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
 
 
-def clip_and_step(model: torch.nn.Module, optimizer: torch.optim.Optimizer, grad_clip: float) -> float:
+def clip_and_step(
+    model: torch.nn.Module, optimizer: torch.optim.Optimizer, grad_clip: float
+) -> float:
     """Clip the gradient norm (if grad_clip > 0), step; returns the pre-clip norm."""
     params = [p for p in model.parameters() if p.grad is not None]
     norm = torch.nn.utils.clip_grad_norm_(params, grad_clip if grad_clip > 0 else float("inf"))

@@ -29,7 +29,9 @@ def rare_family_ids() -> torch.Tensor:
     return torch.tensor([FAMILIES.index(f) for f in RARE_FAMILIES])
 
 
-def model_batch(batch: TensorDictBase, keys: Iterable, device: torch.device | str) -> TensorDictBase:
+def model_batch(
+    batch: TensorDictBase, keys: Iterable, device: torch.device | str
+) -> TensorDictBase:
     """The entries a model reads, on its device (the rest of a drawn batch stays where it is)."""
     return batch.select(*keys).to(device)
 

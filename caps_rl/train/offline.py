@@ -123,7 +123,9 @@ def _check_output_path(key: str, value: str) -> Path:
     while not parent.exists():
         parent = parent.parent
     if not parent.is_dir() or not os.access(parent, os.W_OK):
-        raise ConfigError(key, f"cannot create {str(path)!r}: {str(parent)!r} is not a writable directory")
+        raise ConfigError(
+            key, f"cannot create {str(path)!r}: {str(parent)!r} is not a writable directory"
+        )
     return path
 
 
@@ -163,13 +165,18 @@ def validate_collect(cfg: CollectRunConfig) -> None:
     if cfg.families is not None:
         bad = [f for f in cfg.families if f not in FAMILIES]
         if bad or not cfg.families:
-            raise ConfigError("families", f"unknown family {bad[0] if bad else '[]'!r}; valid: {', '.join(FAMILIES)}")
+            raise ConfigError(
+                "families",
+                f"unknown family {bad[0] if bad else '[]'!r}; valid: {', '.join(FAMILIES)}",
+            )
     if cfg.limit is not None and cfg.limit < 1:
         raise ConfigError("limit", f"must be >= 1 (or null), got {cfg.limit}")
     if cfg.workers < 0:
         raise ConfigError("workers", f"must be >= 0, got {cfg.workers}")
     if cfg.backend not in BACKENDS:
-        raise ConfigError("backend", f"unknown backend {cfg.backend!r}; valid: {', '.join(BACKENDS)}")
+        raise ConfigError(
+            "backend", f"unknown backend {cfg.backend!r}; valid: {', '.join(BACKENDS)}"
+        )
     if cfg.backend == "ray" and cfg.workers < 1:
         raise ConfigError("workers", "backend=ray needs workers >= 1")
     if cfg.capacity is not None and cfg.capacity < 1:
@@ -219,17 +226,25 @@ def collect_dataset(cfg: Any) -> dict:
     dropped: dict[str, str] = {}
     refused = 0
     resumed = False
-    if _non_empty(out) or is_buffer_dir(out):  # (a save killed between its renames leaves `.out.old`)
+    if _non_empty(out) or is_buffer_dir(
+        out
+    ):  # (a save killed between its renames leaves `.out.old`)
         meta = read_manifest(out).get("meta", {}) if is_buffer_dir(out) else {}
         same = meta.get("kind") == COLLECTION_KIND and meta.get("key") == key
         if same and not cfg.overwrite:
             resumed = True
             done = [int(e) for e in meta.get("done", [])]
             # episodes whose env raised stay dropped (deterministic); lost frames are retried
-            dropped = {e: why for e, why in meta.get("dropped", {}).items() if why.startswith(ENV_RAISED)}
+            dropped = {
+                e: why for e, why in meta.get("dropped", {}).items() if why.startswith(ENV_RAISED)
+            }
             refused = int(meta.get("refused", 0))
         elif not cfg.overwrite:
-            what = "a collection with another config" if meta.get("kind") == COLLECTION_KIND else "not a collection"
+            what = (
+                "a collection with another config"
+                if meta.get("kind") == COLLECTION_KIND
+                else "not a collection"
+            )
             raise ConfigError(
                 "output",
                 f"{str(out)!r} exists and is not empty ({what}); pass overwrite=true to replace it or "
@@ -264,19 +279,27 @@ def collect_dataset(cfg: Any) -> dict:
         t0 = time.perf_counter()
         if todo:
             ccfg = CollectConfig(
-                workers=cfg.workers, backend=cfg.backend, ray_address=cfg.ray_address, beta=1.0,
-                seed=cfg.seed, progress=cfg.progress, max_episode_s=cfg.max_episode_s,
+                workers=cfg.workers,
+                backend=cfg.backend,
+                ray_address=cfg.ray_address,
+                beta=1.0,
+                seed=cfg.seed,
+                progress=cfg.progress,
+                max_episode_s=cfg.max_episode_s,
             )
             since_save = 0
             with EpisodeCollector(ccfg) as collector, _save_on_interrupt(save):
-                for result in collector.collect([s for _, s in todo], episode_ids=[i for i, _ in todo], stats=stats):
+                for result in collector.collect(
+                    [s for _, s in todo], episode_ids=[i for i, _ in todo], stats=stats
+                ):
                     if result.samples is None:
                         dropped[str(result.episode)] = result.error or "dropped"
                     else:
                         if len(rb) + result.steps > capacity:
                             save()
                             raise ConfigError(
-                                "capacity", f"{capacity} slots are full after {len(done)} episodes; raise capacity"
+                                "capacity",
+                                f"{capacity} slots are full after {len(done)} episodes; raise capacity",
                             )
                         refused += add_samples(rb, result.samples).refused
                         done.append(result.episode)
@@ -319,9 +342,13 @@ def validate_train_offline(cfg: TrainOfflineConfig) -> None:
     from caps_rl.data.buffer import is_buffer_dir
 
     if not cfg.data or not is_buffer_dir(cfg.data):
-        raise ConfigError("data", f"{cfg.data!r} is not a buffer directory written by scripts/collect.py")
+        raise ConfigError(
+            "data", f"{cfg.data!r} is not a buffer directory written by scripts/collect.py"
+        )
     if cfg.sampler.name not in NAMES:
-        raise ConfigError("sampler.name", f"unknown sampler {cfg.sampler.name!r}; valid: {', '.join(NAMES)}")
+        raise ConfigError(
+            "sampler.name", f"unknown sampler {cfg.sampler.name!r}; valid: {', '.join(NAMES)}"
+        )
     for key, value in (("steps", cfg.steps), ("stage1.steps", cfg.stage1.steps)):
         if value < 0:
             raise ConfigError(key, f"must be >= 0, got {value}")
@@ -336,14 +363,19 @@ def validate_train_offline(cfg: TrainOfflineConfig) -> None:
     if cfg.sampler.num_clusters < 1:
         raise ConfigError("sampler.num_clusters", f"must be >= 1, got {cfg.sampler.num_clusters}")
     if cfg.sampler.alpha < 0 or cfg.sampler.beta < 0:
-        raise ConfigError("sampler.alpha", f"alpha and beta must be >= 0, got {cfg.sampler.alpha}, {cfg.sampler.beta}")
+        raise ConfigError(
+            "sampler.alpha",
+            f"alpha and beta must be >= 0, got {cfg.sampler.alpha}, {cfg.sampler.beta}",
+        )
     if cfg.threads < 0:
         raise ConfigError("threads", f"must be >= 0, got {cfg.threads}")
     out = _check_output_path("output", cfg.output)
     if Path(cfg.data).absolute() == out.absolute():
         raise ConfigError("output", "must not be the data directory")
     if _non_empty(out) and not cfg.overwrite:
-        raise ConfigError("output", f"{str(out)!r} exists and is not empty; pass overwrite=true or choose another")
+        raise ConfigError(
+            "output", f"{str(out)!r} exists and is not empty; pass overwrite=true or choose another"
+        )
 
 
 def _model_configs(cfg: TrainOfflineConfig, variant: str | None):
@@ -406,14 +438,25 @@ def train_offline(cfg: Any) -> dict:
         if manifest["len"] == 0:
             raise ConfigError("data", f"{cfg.data!r} holds no samples")
         strategy = make_sampler(
-            sc.name, manifest["capacity"], num_clusters=sc.num_clusters, alpha=sc.alpha, beta=sc.beta,
-            weighting=sc.weighting, unlabelled_priority=sc.unlabelled_priority,
-            effective_number_beta=sc.effective_number_beta, per_alpha=sc.per_alpha, per_beta=sc.per_beta,
-            per_eps=sc.per_eps, seed=cfg.seed,
+            sc.name,
+            manifest["capacity"],
+            num_clusters=sc.num_clusters,
+            alpha=sc.alpha,
+            beta=sc.beta,
+            weighting=sc.weighting,
+            unlabelled_priority=sc.unlabelled_priority,
+            effective_number_beta=sc.effective_number_beta,
+            per_alpha=sc.per_alpha,
+            per_beta=sc.per_beta,
+            per_eps=sc.per_eps,
+            seed=cfg.seed,
         )
         stage1_cfg, planner_cfg = _model_configs(cfg, strategy.stage1_variant)
         rb, data_meta = load_buffer(
-            cfg.data, sampler=strategy.sampler, batch_size=cfg.stage2.batch_size, scratch_dir=scratch
+            cfg.data,
+            sampler=strategy.sampler,
+            batch_size=cfg.stage2.batch_size,
+            scratch_dir=scratch,
         )
         if _non_empty(out):  # overwrite=true (validated)
             shutil.rmtree(out)
@@ -426,10 +469,15 @@ def train_offline(cfg: Any) -> dict:
             stage1_model = Stage1Model(stage1_cfg)
             run1 = Stage1RunConfig(**{k: s1[k] for k in s1}, **common)
             stage1_opt = make_optimizer(stage1_model, run1)
-            stats["stage1"] = run_stage1(stage1_model, rb, run1, optimizer=stage1_opt, strategy=strategy)
+            stats["stage1"] = run_stage1(
+                stage1_model, rb, run1, optimizer=stage1_opt, strategy=strategy
+            )
         else:
             t0 = time.perf_counter()
-            stats["clustering"] = {**strategy.recluster(rb, progress=cfg.progress), "wall_s": time.perf_counter() - t0}
+            stats["clustering"] = {
+                **strategy.recluster(rb, progress=cfg.progress),
+                "wall_s": time.perf_counter() - t0,
+            }
         torch.manual_seed(cfg.seed)
         planner = Planner(planner_cfg)
         s2 = {**asdict(cfg.stage2), "steps": cfg.steps}

@@ -19,8 +19,17 @@ import torch
 from caps_rl.train.common import StageRunConfig, StepStats, clip_and_step, make_optimizer, resolve
 from caps_rl.train.losses import STAGE1_KEYS, finite_or_raise, model_batch
 
-LOG_KEYS = ("loss", "planner_loss", "vq_loss", "vq_recon", "vq_commitment", "tnt_target", "tnt_offset",
-            "tnt_traj", "tnt_score")
+LOG_KEYS = (
+    "loss",
+    "planner_loss",
+    "vq_loss",
+    "vq_recon",
+    "vq_commitment",
+    "tnt_target",
+    "tnt_offset",
+    "tnt_traj",
+    "tnt_score",
+)
 
 
 @dataclass
@@ -51,7 +60,9 @@ def run_stage1(model, buffer, cfg=None, *, optimizer=None, strategy=None) -> dic
 
     step_stats = StepStats(LOG_KEYS)
     t0 = time.perf_counter()
-    bar = tqdm(range(cfg.steps), desc="stage I", unit="step", disable=not cfg.progress, dynamic_ncols=True)
+    bar = tqdm(
+        range(cfg.steps), desc="stage I", unit="step", disable=not cfg.progress, dynamic_ncols=True
+    )
     out = {}
     for step in bar:
         idx = torch.randint(n, (cfg.batch_size,), generator=gen)
@@ -63,7 +74,11 @@ def run_stage1(model, buffer, cfg=None, *, optimizer=None, strategy=None) -> dic
         grad_norm = clip_and_step(model, optimizer, cfg.grad_clip)
         loss = step_stats.add(step, out, grad_norm)
         if step % 10 == 0:
-            bar.set_postfix(loss=f"{loss:.3f}", ppl=f"{float(out['perplexity']):.1f}", live=int(out["live_codes"]))
+            bar.set_postfix(
+                loss=f"{loss:.3f}",
+                ppl=f"{float(out['perplexity']):.1f}",
+                live=int(out["live_codes"]),
+            )
     bar.close()
     train_s = time.perf_counter() - t0
     stats = step_stats.summary(cfg.steps)
@@ -75,11 +90,17 @@ def run_stage1(model, buffer, cfg=None, *, optimizer=None, strategy=None) -> dic
         samples_per_s=cfg.steps * cfg.batch_size / train_s if train_s > 0 else 0.0,
     )
     if cfg.relabel:
-        stats.update(relabel(model, buffer, strategy, batch_size=cfg.relabel_batch_size, progress=cfg.progress))
+        stats.update(
+            relabel(
+                model, buffer, strategy, batch_size=cfg.relabel_batch_size, progress=cfg.progress
+            )
+        )
     return stats
 
 
-def relabel(model, buffer, strategy=None, *, batch_size: int = 256, progress: bool = False) -> dict[str, float]:
+def relabel(
+    model, buffer, strategy=None, *, batch_size: int = 256, progress: bool = False
+) -> dict[str, float]:
     """Cluster ids of every stored sample from `model`'s VQ codes; sampler updated. Returns stats."""
     from caps_rl.clustering.caps import VQClusterer
     from caps_rl.clustering.registry import label_stats
@@ -91,8 +112,12 @@ def relabel(model, buffer, strategy=None, *, batch_size: int = 256, progress: bo
         label = strategy.recluster(buffer, model, batch_size=batch_size, progress=progress)
         ids = buffer.storage._storage.get("cluster_id")[: len(buffer)]
     else:
-        ids = reassign_clusters(buffer, VQClusterer(model, batch_size=batch_size), batch_size=batch_size,
-                                progress=progress)
+        ids = reassign_clusters(
+            buffer,
+            VQClusterer(model, batch_size=batch_size),
+            batch_size=batch_size,
+            progress=progress,
+        )
         label = label_stats(ids, model.cfg.vq.n_codes)
     perplexity, used = code_usage(torch.as_tensor(ids).long(), model.cfg.vq.n_codes)
     wall = time.perf_counter() - t0

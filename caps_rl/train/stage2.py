@@ -66,13 +66,18 @@ def run_stage2(planner, optimizer, buffer, cfg=None, *, strategy=None) -> dict[s
     draws = DrawStats()
     step_stats = StepStats(LOG_KEYS)
     sample_s = train_s = 0.0
-    bar = tqdm(range(cfg.steps), desc="stage II", unit="step", disable=not cfg.progress, dynamic_ncols=True)
+    bar = tqdm(
+        range(cfg.steps), desc="stage II", unit="step", disable=not cfg.progress, dynamic_ncols=True
+    )
     for step in bar:
         t0 = time.perf_counter()
         batch = _draw(buffer, cfg.batch_size)
         t1 = time.perf_counter()
         weights = importance_weights(batch, cfg.use_weights)
-        out = planner(model_batch(batch, PLANNER_KEYS, device), weights=None if weights is None else weights.to(device))
+        out = planner(
+            model_batch(batch, PLANNER_KEYS, device),
+            weights=None if weights is None else weights.to(device),
+        )
         finite_or_raise(out["loss"], step, "stage II")
         optimizer.zero_grad(set_to_none=True)
         out["loss"].backward()
@@ -127,9 +132,14 @@ def planner_config_from_dict(d: dict):
     from caps_rl.models.planner import PlannerConfig
 
     dec = dict(d["decoder"])
-    dec["offroad_check_steps"] = tuple(dec.get("offroad_check_steps", DecoderConfig.offroad_check_steps))
-    return PlannerConfig(encoder=EncoderConfig(**d["encoder"]), decoder=DecoderConfig(**dec),
-                         target_key=d.get("target_key", "expert_plan"))
+    dec["offroad_check_steps"] = tuple(
+        dec.get("offroad_check_steps", DecoderConfig.offroad_check_steps)
+    )
+    return PlannerConfig(
+        encoder=EncoderConfig(**d["encoder"]),
+        decoder=DecoderConfig(**dec),
+        target_key=d.get("target_key", "expert_plan"),
+    )
 
 
 def stage1_config_from_dict(d: dict):
@@ -140,9 +150,15 @@ def stage1_config_from_dict(d: dict):
     from caps_rl.models.vq import VQConfig
 
     dec = dict(d["decoder"])
-    dec["offroad_check_steps"] = tuple(dec.get("offroad_check_steps", DecoderConfig.offroad_check_steps))
-    return Stage1Config(encoder=EncoderConfig(**d["encoder"]), decoder=DecoderConfig(**dec),
-                        vq=VQConfig(**d["vq"]), vq_weight=d.get("vq_weight", 1.0))
+    dec["offroad_check_steps"] = tuple(
+        dec.get("offroad_check_steps", DecoderConfig.offroad_check_steps)
+    )
+    return Stage1Config(
+        encoder=EncoderConfig(**d["encoder"]),
+        decoder=DecoderConfig(**dec),
+        vq=VQConfig(**d["vq"]),
+        vq_weight=d.get("vq_weight", 1.0),
+    )
 
 
 def planner_entries(planner) -> dict[str, Any]:

@@ -141,7 +141,9 @@ def _diff_frozen(old: Mapping, new: Mapping, prefix: str = "") -> str | None:
             sub = _diff_frozen(a, b, name + ".")
             if sub:
                 return sub
-        elif a != b and not (isinstance(a, (list, tuple)) and isinstance(b, (list, tuple)) and list(a) == list(b)):
+        elif a != b and not (
+            isinstance(a, (list, tuple)) and isinstance(b, (list, tuple)) and list(a) == list(b)
+        ):
             return name
     return None
 
@@ -193,13 +195,18 @@ class ContinualTrainer:
             return
         from caps_rl.config import ConfigError
 
-        saved = torch.load(os.path.join(self.resume_from, STATE_FILE), map_location="cpu", weights_only=False)
+        saved = torch.load(
+            os.path.join(self.resume_from, STATE_FILE), map_location="cpu", weights_only=False
+        )
         old = {k: saved["config"].get(k) for k in FROZEN_KEYS}
         new = {k: as_dict(self.cfg)[k] for k in FROZEN_KEYS}
         bad = _diff_frozen(old, new)
         if bad is not None:
-            raise ConfigError(bad, f"differs from the run being resumed in {self.run_dir!r}; "
-                              "use the same value or a new run_dir")
+            raise ConfigError(
+                bad,
+                f"differs from the run being resumed in {self.run_dir!r}; "
+                "use the same value or a new run_dir",
+            )
         self._saved_state = saved
 
     def _build(self) -> None:
@@ -213,27 +220,42 @@ class ContinualTrainer:
         np.random.seed(cfg.seed % 2**32)
         random.seed(cfg.seed)
         m = cfg.model
-        self.planner_cfg = PlannerConfig(encoder=replace(m.encoder, use_future=False), decoder=m.decoder)
+        self.planner_cfg = PlannerConfig(
+            encoder=replace(m.encoder, use_future=False), decoder=m.decoder
+        )
         self.planner = Planner(self.planner_cfg).to(self.device)
         self.planner_opt = torch.optim.AdamW(
             self.planner.parameters(), lr=cfg.stage2.lr, weight_decay=cfg.stage2.weight_decay
         )
         s = cfg.sampler
         self.strategy = make_sampler(
-            s.name, cfg.buffer.capacity, num_clusters=s.num_clusters, alpha=s.alpha, beta=s.beta,
-            weighting=s.weighting, unlabelled_priority=s.unlabelled_priority, per_alpha=s.per_alpha,
-            per_beta=s.per_beta, per_eps=s.per_eps, seed=cfg.seed,
+            s.name,
+            cfg.buffer.capacity,
+            num_clusters=s.num_clusters,
+            alpha=s.alpha,
+            beta=s.beta,
+            weighting=s.weighting,
+            unlabelled_priority=s.unlabelled_priority,
+            per_alpha=s.per_alpha,
+            per_beta=s.per_beta,
+            per_eps=s.per_eps,
+            seed=cfg.seed,
         )
         self.stage1_model = None
         self.stage1_opt = None
         if self.strategy.needs_stage1:
             s1 = Stage1Config.variant(
-                self.strategy.stage1_variant, encoder=replace(m.encoder, use_future=True),
-                decoder=m.decoder, vq=m.vq, vq_weight=m.vq_weight,
+                self.strategy.stage1_variant,
+                encoder=replace(m.encoder, use_future=True),
+                decoder=m.decoder,
+                vq=m.vq,
+                vq_weight=m.vq_weight,
             )
             self.stage1_model = Stage1Model(s1).to(self.device)
             self.stage1_opt = torch.optim.AdamW(
-                self.stage1_model.parameters(), lr=cfg.stage1.lr, weight_decay=cfg.stage1.weight_decay
+                self.stage1_model.parameters(),
+                lr=cfg.stage1.lr,
+                weight_decay=cfg.stage1.weight_decay,
             )
 
     @property
@@ -257,8 +279,9 @@ class ContinualTrainer:
         if os.path.exists(live):  # the live storage of a crashed (or finished) process
             shutil.rmtree(live)
         batch = max(cfg.stage1.batch_size, cfg.stage2.batch_size)
-        self.rb = make_buffer(cfg.buffer.capacity, sampler=self.strategy.sampler, batch_size=batch,
-                              scratch_dir=live)
+        self.rb = make_buffer(
+            cfg.buffer.capacity, sampler=self.strategy.sampler, batch_size=batch, scratch_dir=live
+        )
         if self.resume_from is not None:
             self._load_state(self._saved_state)
         # data of rounds after the resumed checkpoint belongs to the interrupted round: redone
@@ -282,7 +305,9 @@ class ContinualTrainer:
             if not os.path.isdir(folder):
                 w0, w1 = st["data_rounds"][r]
                 if w1 > st["counters"]["samples_written"] - self.cfg.buffer.capacity and w1 > w0:
-                    raise ValueError(f"resume: {folder} (samples of round {r} still in the buffer) is missing")
+                    raise ValueError(
+                        f"resume: {folder} (samples of round {r} still in the buffer) is missing"
+                    )
                 continue
             slots = torch.load(os.path.join(folder, "slots.pt"))
             if len(slots):
@@ -293,7 +318,9 @@ class ContinualTrainer:
             self.rb.sampler.loads(os.path.join(ck, "sampler"))
             self.rb.storage._storage.get("cluster_id")[:n] = st["cluster_ids"].to(torch.int16)
         if len(self.rb) != n:
-            raise ValueError(f"resume: rebuilt {len(self.rb)} samples from {ck}, the checkpoint says {n}")
+            raise ValueError(
+                f"resume: rebuilt {len(self.rb)} samples from {ck}, the checkpoint says {n}"
+            )
 
     # ------------------------------------------------------------------ checkpoint / resume
     def _state(self) -> dict:
@@ -310,12 +337,17 @@ class ContinualTrainer:
             "stage1_opt": self.stage1_opt.state_dict() if self.stage1_opt is not None else None,
             "strategy": self.strategy.state_dict() if self.stage1_fitted else None,
             "stage1_fitted": self.stage1_fitted,
-            "counters": {"samples_written": self.samples_written, "refused": self.refused,
-                         "dropped": self.dropped},
+            "counters": {
+                "samples_written": self.samples_written,
+                "refused": self.refused,
+                "dropped": self.dropped,
+            },
             "data_rounds": dict(self.data_rounds),
             "checkpoint_written": dict(self.checkpoint_written),
             "buffer_len": n,
-            "cluster_ids": stored_column(self.rb, "cluster_id") if n else torch.zeros(0, dtype=torch.int16),
+            "cluster_ids": stored_column(self.rb, "cluster_id")
+            if n
+            else torch.zeros(0, dtype=torch.int16),
             "history": self.history,
             "rng": _rng_state(),
             "wandb_run_id": self.run_id,
@@ -323,8 +355,10 @@ class ContinualTrainer:
 
     def _load_state(self, st: Mapping) -> None:
         if st.get("version") != STATE_VERSION:
-            raise ValueError(f"checkpoint {self.resume_from!r} has state version {st.get('version')}, "
-                             f"expected {STATE_VERSION}")
+            raise ValueError(
+                f"checkpoint {self.resume_from!r} has state version {st.get('version')}, "
+                f"expected {STATE_VERSION}"
+            )
         self.round = int(st["round"])
         self.planner.load_state_dict(st["planner"])
         self.planner_opt.load_state_dict(st["planner_opt"])
@@ -335,7 +369,11 @@ class ContinualTrainer:
         if self.stage1_fitted and st.get("strategy") is not None:
             self.strategy.load_state_dict(st["strategy"], stage1_model=self.stage1_model)
         c = st["counters"]
-        self.samples_written, self.refused, self.dropped = c["samples_written"], c["refused"], c["dropped"]
+        self.samples_written, self.refused, self.dropped = (
+            c["samples_written"],
+            c["refused"],
+            c["dropped"],
+        )
         self.data_rounds = {int(k): tuple(v) for k, v in st["data_rounds"].items()}
         self.checkpoint_written = {int(k): int(v) for k, v in st["checkpoint_written"].items()}
         self.history = list(st["history"])
@@ -354,7 +392,9 @@ class ContinualTrainer:
         tmp = os.path.join(root, f".tmp_round_{r:04d}_{os.getpid()}")
         shutil.rmtree(tmp, ignore_errors=True)
         os.makedirs(tmp)
-        slots = torch.cat(self._round_slots) if self._round_slots else torch.zeros(0, dtype=torch.long)
+        slots = (
+            torch.cat(self._round_slots) if self._round_slots else torch.zeros(0, dtype=torch.long)
+        )
         if len(slots):
             self.rb.storage.get(slots).memmap(os.path.join(tmp, "samples"))
         _atomic_torch_save(slots, os.path.join(tmp, "slots.pt"))
@@ -397,7 +437,7 @@ class ContinualTrainer:
 
     def _prune(self, root: str) -> None:
         done = sorted(int(d.split("_", 1)[1]) for d in os.listdir(root) if d.startswith("round_"))
-        keep = done[-self.cfg.keep_checkpoints:]
+        keep = done[-self.cfg.keep_checkpoints :]
         for d in done[: -self.cfg.keep_checkpoints]:
             shutil.rmtree(os.path.join(root, f"round_{d:04d}"), ignore_errors=True)
         # a data log is needed while one of its samples is in the buffer of a kept checkpoint
@@ -416,11 +456,17 @@ class ContinualTrainer:
         folder = os.path.join(self.run_dir, "models", f"round_{r:04d}")
         if os.path.isfile(os.path.join(folder, "planner.pt")):
             return folder
-        save_checkpoint(os.path.join(folder, "planner.pt"), {**planner_entries(self.planner), "round": r})
+        save_checkpoint(
+            os.path.join(folder, "planner.pt"), {**planner_entries(self.planner), "round": r}
+        )
         if self.stage1_model is not None:
             save_checkpoint(
                 os.path.join(folder, "stage1.pt"),
-                {"stage1_cfg": asdict(self.stage1_model.cfg), "stage1": self.stage1_model.state_dict(), "round": r},
+                {
+                    "stage1_cfg": asdict(self.stage1_model.cfg),
+                    "stage1": self.stage1_model.state_dict(),
+                    "round": r,
+                },
             )
         return folder
 
@@ -458,12 +504,17 @@ class ContinualTrainer:
 
             c = self.cfg.collect
             ccfg = CollectConfig(
-                workers=c.workers, backend=c.backend, seed=self.cfg.seed * 7919,
-                max_restarts=c.max_worker_restarts, ray_address=c.ray_address, progress=self.cfg.progress,
+                workers=c.workers,
+                backend=c.backend,
+                seed=self.cfg.seed * 7919,
+                max_restarts=c.max_worker_restarts,
+                ray_address=c.ray_address,
+                progress=self.cfg.progress,
                 max_episode_s=c.max_episode_s,
             )
-            self._episode_collector = EpisodeCollector(ccfg, planner_cfg=self.planner_cfg,
-                                                       env_kwargs=self.env_kwargs)
+            self._episode_collector = EpisodeCollector(
+                ccfg, planner_cfg=self.planner_cfg, env_kwargs=self.env_kwargs
+            )
         return self._episode_collector
 
     def close(self) -> None:
@@ -485,8 +536,9 @@ class ContinualTrainer:
         was_training = self.planner.training
         self.planner.eval()
         try:
-            for result in self._collector().collect(specs, episode_ids=ids, beta=beta, planner=planner,
-                                                    stats=stats):
+            for result in self._collector().collect(
+                specs, episode_ids=ids, beta=beta, planner=planner, stats=stats
+            ):
                 if result.samples is not None:
                     a, f = self.insert(result.samples)
                     added += a
@@ -496,17 +548,19 @@ class ContinualTrainer:
         self.dropped += stats.dropped
         d = stats.as_dict()
         out = {f"collect/{k}": v for k, v in d.items()}
-        out.update({
-            "collect/beta": beta,
-            "collect/added": added,
-            "collect/refused": refused,
-            "collect/buffer_size": len(self.rb),
-            "collect/samples_written": self.samples_written,
-            "collect/overwritten": self.samples_written - len(self.rb),
-            "collect/dropped_total": self.dropped,
-            "collect/refused_total": self.refused,
-            "collect/steps_per_s": d["samples_per_s"],  # one env step = one replan = one sample
-        })
+        out.update(
+            {
+                "collect/beta": beta,
+                "collect/added": added,
+                "collect/refused": refused,
+                "collect/buffer_size": len(self.rb),
+                "collect/samples_written": self.samples_written,
+                "collect/overwritten": self.samples_written - len(self.rb),
+                "collect/dropped_total": self.dropped,
+                "collect/refused_total": self.refused,
+                "collect/steps_per_s": d["samples_per_s"],  # one env step = one replan = one sample
+            }
+        )
         for e in stats.errors[:5]:
             self.print(f"[round {r}] collect: {e}")
         return out
@@ -514,8 +568,12 @@ class ContinualTrainer:
     def _run_cfg(self, params, r: int, salt: int) -> dict:
         from dataclasses import asdict
 
-        return {**asdict(params), "device": self.cfg.device, "progress": self.cfg.progress,
-                "seed": (self.cfg.seed * 1009 + r) * 4 + salt}
+        return {
+            **asdict(params),
+            "device": self.cfg.device,
+            "progress": self.cfg.progress,
+            "seed": (self.cfg.seed * 1009 + r) * 4 + salt,
+        }
 
     def stage1(self, r: int) -> dict:
         """Re-fit the clusterer (warm start) on the buffer, re-cluster every stored sample."""
@@ -526,16 +584,24 @@ class ContinualTrainer:
         if self.stage1_model is not None:
             from caps_rl.train.stage1 import run_stage1
 
-            stats = run_stage1(self.stage1_model, self.rb, self._run_cfg(cfg.stage1, r, 1),
-                               optimizer=self.stage1_opt, strategy=self.strategy)
+            stats = run_stage1(
+                self.stage1_model,
+                self.rb,
+                self._run_cfg(cfg.stage1, r, 1),
+                optimizer=self.stage1_opt,
+                strategy=self.strategy,
+            )
         else:  # k-means baselines: re-fit on the stored plans
             if len(self.rb) < cfg.sampler.num_clusters:
-                self.print(f"[round {r}] stage1: {len(self.rb)} samples < {cfg.sampler.num_clusters} "
-                           "clusters; k-means skipped")
+                self.print(
+                    f"[round {r}] stage1: {len(self.rb)} samples < {cfg.sampler.num_clusters} "
+                    "clusters; k-means skipped"
+                )
                 return {}
             t0 = time.perf_counter()
-            stats = self.strategy.recluster(self.rb, batch_size=cfg.stage1.relabel_batch_size,
-                                            progress=cfg.progress)
+            stats = self.strategy.recluster(
+                self.rb, batch_size=cfg.stage1.relabel_batch_size, progress=cfg.progress
+            )
             stats["kmeans_s"] = time.perf_counter() - t0
         self.stage1_fitted = True
         return {f"stage1/{k}": v for k, v in stats.items()}
@@ -545,8 +611,13 @@ class ContinualTrainer:
 
         if len(self.rb) == 0 or self.cfg.stage2.steps == 0:
             return {}
-        stats = run_stage2(self.planner, self.planner_opt, self.rb, self._run_cfg(self.cfg.stage2, r, 2),
-                           strategy=self.strategy)
+        stats = run_stage2(
+            self.planner,
+            self.planner_opt,
+            self.rb,
+            self._run_cfg(self.cfg.stage2, r, 2),
+            strategy=self.strategy,
+        )
         return {f"stage2/{k}": v for k, v in stats.items()}
 
     def sampler_stats(self) -> dict:
@@ -554,7 +625,11 @@ class ContinualTrainer:
         from caps_rl.data.buffer import stored_column
 
         k = self.cfg.sampler.num_clusters
-        ids = stored_column(self.rb, "cluster_id").long() if len(self.rb) else torch.zeros(0, dtype=torch.long)
+        ids = (
+            stored_column(self.rb, "cluster_id").long()
+            if len(self.rb)
+            else torch.zeros(0, dtype=torch.long)
+        )
         labelled = ids[ids >= 0]
         counts = torch.bincount(labelled, minlength=k)[:k].numpy()
         stats = self.rb.sampler.stats() if hasattr(self.rb.sampler, "stats") else None
@@ -574,9 +649,17 @@ class ContinualTrainer:
             scalars["sampler/effective_sample_size"] = float(stats["effective_sample_size"])
             scalars["sampler/ess_fraction"] = float(stats["ess_fraction"])
             scalars["sampler/max_cluster_probability"] = float(stats["max_cluster_probability"])
-        return {"scalars": scalars, "counts": counts, "probs": probs, "weights": weights, "ids": ids}
+        return {
+            "scalars": scalars,
+            "counts": counts,
+            "probs": probs,
+            "weights": weights,
+            "ids": ids,
+        }
 
-    def cluster_examples(self, ids: torch.Tensor, clusters: list[int], per_cluster: int) -> dict[int, list]:
+    def cluster_examples(
+        self, ids: torch.Tensor, clusters: list[int], per_cluster: int
+    ) -> dict[int, list]:
         """Up to ``per_cluster`` stored scenes of each cluster (evenly spaced over the buffer)."""
         out: dict[int, list] = {}
         if per_cluster <= 0:
@@ -585,7 +668,9 @@ class ContinualTrainer:
             where = torch.nonzero(ids == c).reshape(-1)
             if len(where) == 0:
                 continue
-            pick = where[torch.linspace(0, len(where) - 1, min(per_cluster, len(where))).round().long()]
+            pick = where[
+                torch.linspace(0, len(where) - 1, min(per_cluster, len(where))).round().long()
+            ]
             td = self.rb.storage.get(pick)
             out[c] = [td[i] for i in range(td.batch_size[0])]
         return out
@@ -618,13 +703,22 @@ class ContinualTrainer:
             self._save_models(r)
         specs = eval_specs(suite_name, limit)
         t0 = time.perf_counter()
-        rows = run_suite(specs, "checkpoint", workers=cfg.eval.workers, progress=cfg.progress,
-                         driver_kwargs={"checkpoint": ckpt})
+        rows = run_suite(
+            specs,
+            "checkpoint",
+            workers=cfg.eval.workers,
+            progress=cfg.progress,
+            driver_kwargs={"checkpoint": ckpt},
+        )
         result = aggregate(rows, family_order=FAMILIES)
         result["wall_time_s"] = time.perf_counter() - t0
         result["scenarios"] = rows
         videos: list[str] = []
-        failed = [s for s, row in zip(specs, rows, strict=True) if not row.get("success", False) and row.get("status") == "ok"]
+        failed = [
+            s
+            for s, row in zip(specs, rows, strict=True)
+            if not row.get("success", False) and row.get("status") == "ok"
+        ]
         video_dir = os.path.join(self.run_dir, "eval", "videos", f"{prefix}_round_{r:04d}")
         for spec in failed[: cfg.eval.videos]:
             row = evaluate_spec(spec, "checkpoint", {"checkpoint": ckpt}, video_dir=video_dir)
@@ -645,7 +739,9 @@ class ContinualTrainer:
         rec: dict[str, Any] = {"round": r}
         self._round_slots = []
         self._round_w0 = self.samples_written
-        shutil.rmtree(os.path.join(self.run_dir, "models", f"round_{r:04d}"), ignore_errors=True)  # a redo
+        shutil.rmtree(
+            os.path.join(self.run_dir, "models", f"round_{r:04d}"), ignore_errors=True
+        )  # a redo
         tick = time.perf_counter()
 
         def lap(name: str) -> None:
@@ -658,9 +754,15 @@ class ContinualTrainer:
         m = self.collect(r)
         lap("collect")
         self.logger.log_scalars(r, m)
-        rec.update(beta=m["collect/beta"], episodes=int(m["collect/episodes"]), samples=int(m["collect/added"]),
-                   dropped=int(m["collect/dropped"]), refused=int(m["collect/refused"]),
-                   collect_sps=float(m["collect/samples_per_s"]), expert_share=float(m["collect/expert_share"]))
+        rec.update(
+            beta=m["collect/beta"],
+            episodes=int(m["collect/episodes"]),
+            samples=int(m["collect/added"]),
+            dropped=int(m["collect/dropped"]),
+            refused=int(m["collect/refused"]),
+            collect_sps=float(m["collect/samples_per_s"]),
+            expert_share=float(m["collect/expert_share"]),
+        )
         if r % cfg.stage1.every == 0 and self.has_stage1:
             self._phase(r, "stage1")
             m = self.stage1(r)
@@ -674,8 +776,13 @@ class ContinualTrainer:
         if self.logger.enabled:
             examples = self.cluster_examples(st["ids"], order, cfg.logger.cluster_examples)
             self.logger.log_clusters(
-                r, st["counts"], st["probs"], st["weights"], examples,
-                max_clusters=cfg.logger.table_clusters, plans=self._plans_of(examples),
+                r,
+                st["counts"],
+                st["probs"],
+                st["weights"],
+                examples,
+                max_clusters=cfg.logger.table_clusters,
+                plans=self._plans_of(examples),
             )
         rec["clusters_used"] = int((st["counts"] > 0).sum())
         lap("sampler_log")
@@ -690,8 +797,12 @@ class ContinualTrainer:
             self._phase(r, f"evaluate {cfg.eval.suite}")
             result = self.evaluate(r, cfg.eval.suite, cfg.eval.limit, "eval")
             self.logger.log_eval(r, result, prefix="eval", videos=result["videos"])
-            rec.update(eval_ds=result["overall"].get("ds"), eval_sr=result["overall"].get("sr"),
-                       eval_rc=result["overall"].get("rc"), eval_n=result["overall"].get("n"))
+            rec.update(
+                eval_ds=result["overall"].get("ds"),
+                eval_sr=result["overall"].get("sr"),
+                eval_rc=result["overall"].get("rc"),
+                eval_n=result["overall"].get("n"),
+            )
             lap("eval")
         rec["buffer"] = len(self.rb)
         rec["wall_s"] = time.perf_counter() - t0
@@ -714,21 +825,31 @@ class ContinualTrainer:
         t_start = time.perf_counter()
         self._open_run_dir()
         if self.resumed_at is not None:
-            self.print(f"resuming {self.run_dir} after round {self.resumed_at - 1} "
-                       f"({len(self.rb)} samples in the buffer)")
+            self.print(
+                f"resuming {self.run_dir} after round {self.resumed_at - 1} "
+                f"({len(self.rb)} samples in the buffer)"
+            )
         final_path = os.path.join(self.run_dir, "eval", f"final_round_{cfg.rounds - 1:04d}.json")
         done = self.round >= cfg.rounds and not (cfg.eval.final and not os.path.isfile(final_path))
         if done:  # a finished run re-run: report it, do not open an empty W&B segment
             from caps_rl.config import logger_mode
             from caps_rl.logging import RunLogger
 
-            self.print(f"{self.run_dir} already holds all {cfg.rounds} rounds (rounds=N continues it)")
+            self.print(
+                f"{self.run_dir} already holds all {cfg.rounds} rounds (rounds=N continues it)"
+            )
             self.logger = RunLogger("disabled", self.run_dir, run_id=self.run_id)
             self._wandb_mode = logger_mode(cfg.logger)
-            segments = sorted(glob.glob(os.path.join(self.run_dir, "wandb", f"offline-run-*-{self.run_id}")))
-            self._wandb_path = segments[-1] if segments and self._wandb_mode == "offline" else self.run_id
+            segments = sorted(
+                glob.glob(os.path.join(self.run_dir, "wandb", f"offline-run-*-{self.run_id}"))
+            )
+            self._wandb_path = (
+                segments[-1] if segments and self._wandb_mode == "offline" else self.run_id
+            )
         else:
-            self.logger = make_logger(cfg.logger, self.run_dir, config=as_dict(cfg), run_id=self.run_id)
+            self.logger = make_logger(
+                cfg.logger, self.run_dir, config=as_dict(cfg), run_id=self.run_id
+            )
             self.run_id = self.logger.run_id
             self._wandb_mode, self._wandb_path = self.logger.mode, self.logger.run_path
         exit_code = 1
@@ -739,15 +860,22 @@ class ContinualTrainer:
             if cfg.eval.final and not os.path.isfile(final_path):
                 r = cfg.rounds - 1
                 self._phase(r, "evaluate bench220 (final)")
-                result = self.evaluate(r, "bench220", cfg.eval.final_limit, "final")  # writes final_path last
+                result = self.evaluate(
+                    r, "bench220", cfg.eval.final_limit, "final"
+                )  # writes final_path last
                 self.logger.log_eval(r, result, prefix="eval/final", videos=result["videos"])
             if cfg.eval.final and os.path.isfile(final_path):
                 with open(final_path) as f:
                     overall = json.load(f)["overall"]
                 self.final_eval = {k: overall.get(k) for k in ("ds", "sr", "rc", "n")}
             summary = self.summary(time.perf_counter() - t_start)
-            self.logger.summary({"rounds": summary["rounds"], "samples_written": summary["samples_written"],
-                                 "clusters_used": summary["clusters_used"]})
+            self.logger.summary(
+                {
+                    "rounds": summary["rounds"],
+                    "samples_written": summary["samples_written"],
+                    "clusters_used": summary["clusters_used"],
+                }
+            )
             exit_code = 0
         finally:
             self.close()
@@ -762,10 +890,12 @@ class ContinualTrainer:
         if rec.get("eval_ds") is not None:
             ev = f" quick DS {rec['eval_ds']:.1f} SR {rec['eval_sr']:.1f}%"
         loss = rec.get("stage2_loss")
-        return (f"[round {rec['round']}] done in {rec['wall_s']:.0f}s: beta {rec['beta']:.2f}, "
-                f"{rec['episodes']} episodes, {rec['samples']} samples ({rec['collect_sps']:.1f}/s), "
-                f"buffer {rec['buffer']}, {rec['clusters_used']} clusters, stage II loss "
-                f"{loss if loss is None else round(loss, 3)}{ev}")
+        return (
+            f"[round {rec['round']}] done in {rec['wall_s']:.0f}s: beta {rec['beta']:.2f}, "
+            f"{rec['episodes']} episodes, {rec['samples']} samples ({rec['collect_sps']:.1f}/s), "
+            f"buffer {rec['buffer']}, {rec['clusters_used']} clusters, stage II loss "
+            f"{loss if loss is None else round(loss, 3)}{ev}"
+        )
 
     def summary(self, wall_s: float) -> dict:
         from caps_rl.data.buffer import stored_column
@@ -804,8 +934,10 @@ class ContinualTrainer:
             ds = "-" if h.get("eval_ds") is None else f"{h['eval_ds']:.1f}"
             sr = "-" if h.get("eval_sr") is None else f"{h['eval_sr']:.1f}"
             loss = "-" if h.get("stage2_loss") is None else f"{h['stage2_loss']:.3f}"
-            lines.append(f"{h['round']:>5} {h['beta']:>5.2f} {h['episodes']:>8} {h['samples']:>7} "
-                         f"{h['buffer']:>7} {h['clusters_used']:>8} {loss:>7} {ds:>6} {sr:>6} {h['wall_s']:>7.0f}")
+            lines.append(
+                f"{h['round']:>5} {h['beta']:>5.2f} {h['episodes']:>8} {h['samples']:>7} "
+                f"{h['buffer']:>7} {h['clusters_used']:>8} {loss:>7} {ds:>6} {sr:>6} {h['wall_s']:>7.0f}"
+            )
         lines.append(
             f"samples: {s['samples_written']} written, {s['buffer_size']} in the buffer "
             f"({s['overwritten']} overwritten), {s['refused']} refused (non-finite), "
@@ -816,7 +948,9 @@ class ContinualTrainer:
             lines.append(f"bench220: DS {fe['ds']:.1f} SR {fe['sr']:.1f}% over {fe['n']} scenarios")
         if s["wandb_mode"] == "offline":
             lines.append(f"W&B run (offline) {s['wandb_run_id']}: {s['wandb_run_path']}")
-            lines.append(f"  upload later: wandb sync {s['run_dir']}/wandb/offline-run-*-{s['wandb_run_id']}")
+            lines.append(
+                f"  upload later: wandb sync {s['run_dir']}/wandb/offline-run-*-{s['wandb_run_id']}"
+            )
         elif s["wandb_mode"] == "online":
             lines.append(f"W&B run: {s['wandb_run_path']}")
         else:

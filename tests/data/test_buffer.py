@@ -42,8 +42,9 @@ def test_round_trip_same_sampler_keeps_data_counters_and_sampler_state(tmp_path)
     rb.update_priority(torch.tensor([3]), torch.tensor([1000.0]))
     B.add_samples(rb, scenes(12, start=12))  # wraps: 24 written into 20 slots
     path = B.save_buffer(rb, tmp_path / "buf", meta={"note": "x"})
-    rb2, meta = B.load_buffer(path, sampler=PrioritizedSampler(20, 1.0, 0.0), batch_size=5,
-                              scratch_dir=tmp_path / "s2")
+    rb2, meta = B.load_buffer(
+        path, sampler=PrioritizedSampler(20, 1.0, 0.0), batch_size=5, scratch_dir=tmp_path / "s2"
+    )
     assert meta == {"note": "x"} and rb2.sample().batch_size[0] == 5
     assert len(rb2) == len(rb) == 20
     assert B.written_total(rb2) == B.written_total(rb) == 24

@@ -34,7 +34,9 @@ def check_episode(ep: TensorDict, episode_id: int) -> None:
     for k in range(n - 1):  # step 1 of sample k is where sample k + 1 stands, at its speed
         nxt = ep["ego_past"][k + 1]
         assert float(ep["ego_future"][k, 0, 3]) == pytest.approx(float(nxt[-1, 4]), abs=1e-4)
-        assert float(ep["ego_future"][k, 0, :2].norm()) == pytest.approx(float(nxt[-2, :2].norm()), abs=1e-3)
+        assert float(ep["ego_future"][k, 0, :2].norm()) == pytest.approx(
+            float(nxt[-2, :2].norm()), abs=1e-3
+        )
     assert bool(ep["expert_plan"].abs().sum(-1).sum(-1).gt(0).all())  # every state labelled
 
 
@@ -50,8 +52,11 @@ def test_two_workers_collect_two_short_hindsight_filled_episodes():
     assert stats.episodes == 2 and stats.dropped == 0 and stats.expert_episodes == 2
     assert stats.samples == sum(e.batch_size[0] for e in episodes)
     # the same jobs in this process give the same samples (workers do not change the data)
-    local, _ = collect_episodes(specs, cfg=CollectConfig(workers=0, progress=False, max_episode_s=SHORT_S),
-                                episode_ids=[5, 9])
+    local, _ = collect_episodes(
+        specs,
+        cfg=CollectConfig(workers=0, progress=False, max_episode_s=SHORT_S),
+        episode_ids=[5, 9],
+    )
     for a, b in zip(episodes, local, strict=True):
         assert torch.allclose(a["ego_past"], b["ego_past"], atol=1e-2)
         assert torch.allclose(a["expert_plan"], b["expert_plan"], atol=1e-2)
@@ -113,7 +118,9 @@ def test_dagger_draw_is_deterministic_with_probability_beta():
     draws = np.array([expert_drives(e, 0.3, seed=7) for e in range(2000)])
     assert abs(draws.mean() - 0.3) < 0.04
     assert (draws == np.array([expert_drives(e, 0.3, seed=7) for e in range(2000)])).all()
-    assert all(expert_drives(e, 1.0) for e in range(50)) and not any(expert_drives(e, 0.0) for e in range(50))
+    assert all(expert_drives(e, 1.0) for e in range(50)) and not any(
+        expert_drives(e, 0.0) for e in range(50)
+    )
 
 
 def fake_frames(episode: int, steps: list[int], last: int, worker: int = 0) -> TensorDict:
@@ -131,9 +138,15 @@ def fake_frames(episode: int, steps: list[int], last: int, worker: int = 0) -> T
     nxt["meta", "step"] = td["meta", "step"] + 1
     nxt["ego_past"][..., 4] = nxt["meta", "step"].float()[:, None]
     nxt["done"] = (td["meta", "step"] == last)[:, None]
-    nxt["info"] = TensorDict({"error": torch.zeros(n, dtype=torch.bool), "completed": nxt["done"][:, 0],
-                              "collided": torch.zeros(n, dtype=torch.bool),
-                              "offroad": torch.zeros(n, dtype=torch.bool)}, [n])
+    nxt["info"] = TensorDict(
+        {
+            "error": torch.zeros(n, dtype=torch.bool),
+            "completed": nxt["done"][:, 0],
+            "collided": torch.zeros(n, dtype=torch.bool),
+            "offroad": torch.zeros(n, dtype=torch.bool),
+        },
+        [n],
+    )
     td["next"] = nxt
     return td
 
@@ -144,13 +157,21 @@ def test_assembler_rebuilds_interleaved_episodes():
     b1 = fake_frames(9, [1, 0], last=1, worker=1)  # out of order inside a batch
     asm = EpisodeAssembler()
     finished = asm.add(torch.cat([a1, drain, b1]))
-    assert [r.episode for r in finished] == [9] and finished[0].samples["meta", "step"].tolist() == [0, 1]
+    assert [r.episode for r in finished] == [9] and finished[0].samples[
+        "meta", "step"
+    ].tolist() == [0, 1]
     assert asm.in_flight == [5]
     finished = asm.add(torch.cat([drain, a2]))
     assert [r.episode for r in finished] == [5] and asm.in_flight == []
     ep = finished[0].samples
     assert ep["meta", "step"].tolist() == [0, 1, 2, 3, 4]
-    assert ep["ego_future"][:, 0, 3].tolist() == [1.0, 2.0, 3.0, 4.0, 5.0]  # from the final observation
+    assert ep["ego_future"][:, 0, 3].tolist() == [
+        1.0,
+        2.0,
+        3.0,
+        4.0,
+        5.0,
+    ]  # from the final observation
     assert ep["ego_future_mask"].sum(-1).tolist() == [5, 4, 3, 2, 1]
 
 
@@ -169,6 +190,7 @@ def test_assembler_drops_an_episode_whose_frames_were_lost():
 @pytest.mark.slow
 def test_ray_backend_collects_on_a_local_ray_instance():
     import ray  # noqa: F401  (the [ray] extra: `make test` installs it; missing ray fails here)
+
     specs = suite("train_mix", n_episodes=2, seed=0)
     cfg = CollectConfig(workers=2, backend="ray", progress=False, max_episode_s=1.0)
     try:

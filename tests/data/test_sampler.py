@@ -30,8 +30,12 @@ def _data(ids, start: int = 0) -> TensorDict:
     ids = torch.as_tensor(ids, dtype=torch.int16)
     n = ids.numel()
     return TensorDict(
-        {"obs": torch.arange(start, start + n, dtype=torch.float32)[:, None].expand(n, 3).clone(),
-         "cluster_id": ids},
+        {
+            "obs": torch.arange(start, start + n, dtype=torch.float32)[:, None]
+            .expand(n, 3)
+            .clone(),
+            "cluster_id": ids,
+        },
         batch_size=[n],
     )
 
@@ -63,7 +67,8 @@ def test_public_import_and_base_class():
 def test_torchrl_prioritized_sampler_extension_works():
     """TorchRL's own PER (C++ segment trees) builds and samples: our baseline is usable."""
     rb = TensorDictReplayBuffer(
-        storage=LazyTensorStorage(16), sampler=PrioritizedSampler(16, alpha=0.6, beta=0.4),
+        storage=LazyTensorStorage(16),
+        sampler=PrioritizedSampler(16, alpha=0.6, beta=0.4),
         batch_size=8,
     )
     rb.extend(TensorDict({"x": torch.arange(16.0), "td_error": torch.rand(16)}, [16]))
@@ -333,7 +338,8 @@ def test_state_dict_round_trip_is_exact():
     state = sampler.state_dict()
     assert all(isinstance(v, torch.Tensor) for k, v in state.items() if k == "codes")
     clone_rb = TensorDictReplayBuffer(
-        storage=LazyTensorStorage(200), sampler=CAPSPrioritizedSampler(200, num_clusters=K),
+        storage=LazyTensorStorage(200),
+        sampler=CAPSPrioritizedSampler(200, num_clusters=K),
         batch_size=32,
     )
     clone_rb.load_state_dict(rb.state_dict())  # the whole buffer, sampler included

@@ -13,10 +13,24 @@ import pytest
 ROOT = Path(__file__).resolve().parents[2]
 SCRIPT = ROOT / "scripts" / "bench_sampler.py"
 TINY = {
-    "items": 3000, "batch": 64, "clusters": 8, "zipf": 1.0, "write": 300, "update": 32,
-    "repeats": 2, "inner": 2, "write_repeats": 3, "slow_repeats": 1, "per_alpha": 0.6,
-    "per_beta": 0.4, "caps_alpha": 1.0, "caps_beta": 0.0, "seed": 0, "threads": 1,
-    "clock": "process", "memory_probe": False,
+    "items": 3000,
+    "batch": 64,
+    "clusters": 8,
+    "zipf": 1.0,
+    "write": 300,
+    "update": 32,
+    "repeats": 2,
+    "inner": 2,
+    "write_repeats": 3,
+    "slow_repeats": 1,
+    "per_alpha": 0.6,
+    "per_beta": 0.4,
+    "caps_alpha": 1.0,
+    "caps_beta": 0.0,
+    "seed": 0,
+    "threads": 1,
+    "clock": "process",
+    "memory_probe": False,
 }
 
 
@@ -52,7 +66,10 @@ def test_command_line_writes_json(tmp_path):
     out = tmp_path / "bench.json"
     args = [f"{k}={v}" for k, v in TINY.items()] + [f"output={out}"]
     proc = subprocess.run(
-        [sys.executable, str(SCRIPT), *args], cwd=tmp_path, capture_output=True, text=True,
+        [sys.executable, str(SCRIPT), *args],
+        cwd=tmp_path,
+        capture_output=True,
+        text=True,
         timeout=300,
     )
     assert proc.returncode == 0, proc.stderr[-2000:]

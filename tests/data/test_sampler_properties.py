@@ -160,9 +160,13 @@ def test_importance_weights_match_the_formula(sizes, alpha, beta, weighting, see
 @settings(max_examples=30, derandomize=True, deadline=None, database=None)
 @given(
     ops=st.lists(
-        st.tuples(st.sampled_from(["extend", "add", "recluster", "update", "sample"]),
-                  st.integers(1, 40), st.integers(0, 10**6)),
-        min_size=1, max_size=25,
+        st.tuples(
+            st.sampled_from(["extend", "add", "recluster", "update", "sample"]),
+            st.integers(1, 40),
+            st.integers(0, 10**6),
+        ),
+        min_size=1,
+        max_size=25,
     )
 )
 def test_random_operation_sequences_keep_the_sampler_consistent(ops):
@@ -171,7 +175,8 @@ def test_random_operation_sequences_keep_the_sampler_consistent(ops):
     capacity, k = 64, 4
     sampler = CAPSPrioritizedSampler(capacity, num_clusters=k)
     rb = TensorDictReplayBuffer(
-        storage=LazyTensorStorage(capacity), sampler=sampler,
+        storage=LazyTensorStorage(capacity),
+        sampler=sampler,
         generator=torch.Generator().manual_seed(0),
     )
     expected = np.full(capacity, -2, dtype=np.int64)  # -2: slot never written
@@ -187,8 +192,10 @@ def test_random_operation_sequences_keep_the_sampler_consistent(ops):
             else:
                 expected[rb.extend(data).numpy()] = ids.numpy()
         elif op in ("recluster", "update"):
-            slots = torch.arange(size) if op == "recluster" else torch.randint(
-                0, size, (n,), generator=gen
+            slots = (
+                torch.arange(size)
+                if op == "recluster"
+                else torch.randint(0, size, (n,), generator=gen)
             )
             new = torch.randint(-1, k, (slots.numel(),), generator=gen)
             sampler.update_clusters(slots, new)

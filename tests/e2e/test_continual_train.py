@@ -61,13 +61,22 @@ def _env() -> dict:
 def run_script(run_dir, *args, timeout=600) -> subprocess.CompletedProcess:
     return subprocess.run(
         [sys.executable, str(SCRIPT), f"run_dir={run_dir}", *TINY, *args],
-        capture_output=True, text=True, timeout=timeout, env=_env(), cwd=run_dir.parent,
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        env=_env(),
+        cwd=run_dir.parent,
     )
 
 
 def read_run(path) -> dict:
-    out = subprocess.run([WANDB, "leet", "inspect", "--summary", "--json", str(path)],
-                         capture_output=True, text=True, timeout=120, check=True)
+    out = subprocess.run(
+        [WANDB, "leet", "inspect", "--summary", "--json", str(path)],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        check=True,
+    )
     return json.loads(out.stdout)
 
 
@@ -78,7 +87,9 @@ def offline_runs(run_dir: Path) -> list[Path]:
 def buffer_pairs(folder: Path) -> set[tuple[int, int]]:
     """(episode, step) of every sample saved in a memmap TensorDict folder (a data log or the live buffer)."""
     td = TensorDict.load_memmap(folder)
-    return set(zip(td.get(("meta", "episode")).tolist(), td.get(("meta", "step")).tolist(), strict=True))
+    return set(
+        zip(td.get(("meta", "episode")).tolist(), td.get(("meta", "step")).tolist(), strict=True)
+    )
 
 
 def final_pairs(run_dir: Path) -> list[tuple[int, int]]:
@@ -92,8 +103,12 @@ def final_pairs(run_dir: Path) -> list[tuple[int, int]]:
         folder = run_dir / "data" / f"round_{r:04d}"
         slots = torch.load(folder / "slots.pt")
         td = TensorDict.load_memmap(folder / "samples")
-        for s, e, k in zip(slots.tolist(), td.get(("meta", "episode")).tolist(), td.get(("meta", "step")).tolist(),
-                           strict=True):
+        for s, e, k in zip(
+            slots.tolist(),
+            td.get(("meta", "episode")).tolist(),
+            td.get(("meta", "step")).tolist(),
+            strict=True,
+        ):
             pairs[s] = (e, k)
     assert len(pairs) == st["buffer_len"]
     return [pairs[s] for s in sorted(pairs)]
@@ -101,8 +116,16 @@ def final_pairs(run_dir: Path) -> list[tuple[int, int]]:
 
 def test_tiny_run_prints_summary_and_logs_wandb_offline(tmp_path):
     run_dir = tmp_path / "run"
-    res = run_script(run_dir, "rounds=2", "collect.workers=1", "eval.limit=1", "eval.workers=0", "eval.videos=1",
-                     "eval.final=true", "eval.final_limit=1")
+    res = run_script(
+        run_dir,
+        "rounds=2",
+        "collect.workers=1",
+        "eval.limit=1",
+        "eval.workers=0",
+        "eval.videos=1",
+        "eval.final=true",
+        "eval.final_limit=1",
+    )
     assert res.returncode == 0, res.stderr[-3000:]
     out = res.stdout
     assert "caps-rl continual run" in out and "clusters used" in out and "W&B run (offline)" in out
@@ -121,13 +144,34 @@ def test_tiny_run_prints_summary_and_logs_wandb_offline(tmp_path):
     s = run["summary"]
     assert s["round"] == 1
     expected = [
-        "collect/episodes", "collect/samples", "collect/samples_per_s", "collect/steps_per_s", "collect/beta",
-        "collect/expert_share", "collect/collisions", "collect/offroad", "collect/dropped", "collect/refused",
-        "stage1/loss", "stage1/perplexity", "stage1/live_codes", "stage1/restarts",
-        "stage2/loss", "stage2/samples_per_s", "stage2/draw/rare_share",
-        "sampler/cluster_histogram", "sampler/cluster_probability_table", "sampler/clusters",
-        "sampler/effective_sample_size", "sampler/live_clusters",
-        "eval/ds", "eval/sr", "eval/rc", "eval/families", "eval/final/ds", "eval/final/families",
+        "collect/episodes",
+        "collect/samples",
+        "collect/samples_per_s",
+        "collect/steps_per_s",
+        "collect/beta",
+        "collect/expert_share",
+        "collect/collisions",
+        "collect/offroad",
+        "collect/dropped",
+        "collect/refused",
+        "stage1/loss",
+        "stage1/perplexity",
+        "stage1/live_codes",
+        "stage1/restarts",
+        "stage2/loss",
+        "stage2/samples_per_s",
+        "stage2/draw/rare_share",
+        "sampler/cluster_histogram",
+        "sampler/cluster_probability_table",
+        "sampler/clusters",
+        "sampler/effective_sample_size",
+        "sampler/live_clusters",
+        "eval/ds",
+        "eval/sr",
+        "eval/rc",
+        "eval/families",
+        "eval/final/ds",
+        "eval/final/families",
     ]
     missing = [k for k in expected if k not in s]
     assert not missing, missing
@@ -139,17 +183,33 @@ def test_sigkill_mid_round_then_resume(tmp_path):
     """kill -9 in round 1 (after its samples are in the live buffer); the rerun ends with the same rounds,
     round 0's (episode, step) set intact and round 1 collected exactly once (same episode ids)."""
     run_dir = tmp_path / "run"
-    args = [sys.executable, str(SCRIPT), f"run_dir={run_dir}", *TINY, "rounds=2", "collect.workers=1",
-            "eval.every=0"]
-    proc = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=_env(),
-                            cwd=tmp_path, start_new_session=True)
+    args = [
+        sys.executable,
+        str(SCRIPT),
+        f"run_dir={run_dir}",
+        *TINY,
+        "rounds=2",
+        "collect.workers=1",
+        "eval.every=0",
+    ]
+    proc = subprocess.Popen(
+        args,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+        env=_env(),
+        cwd=tmp_path,
+        start_new_session=True,
+    )
     seen = []
     try:
         deadline = time.monotonic() + 600
         for line in proc.stdout:
             seen.append(line)
             if line.startswith("[round 1] stage2"):
-                os.killpg(proc.pid, signal.SIGKILL)  # the trainer, its collector workers, wandb-core
+                os.killpg(
+                    proc.pid, signal.SIGKILL
+                )  # the trainer, its collector workers, wandb-core
                 break
             assert time.monotonic() < deadline, "".join(seen[-30:])
         proc.wait(timeout=60)
@@ -172,7 +232,9 @@ def test_sigkill_mid_round_then_resume(tmp_path):
     assert [h["round"] for h in summary["history"]] == [0, 1]
 
     pairs = final_pairs(run_dir)
-    assert len(pairs) == len(set(pairs)) == summary["buffer_size"] == summary["samples_written"]  # no duplicates
+    assert (
+        len(pairs) == len(set(pairs)) == summary["buffer_size"] == summary["samples_written"]
+    )  # no duplicates
     final = set(pairs)
     assert round0 <= final  # nothing of the completed round lost
     # round 1 redone once: the same episode ids as the killed try, each a contiguous 0..T-1 run of steps
@@ -227,8 +289,16 @@ def flaky_factory(spec, bad_seed: int, mode: str):
 def _tiny_trainer_cfg(run_dir: Path, **over) -> dict:
     from omegaconf import OmegaConf
 
-    cfg = OmegaConf.from_dotlist([*TINY, f"run_dir={run_dir}", "rounds=1", "eval.every=0", "logger.mode=disabled",
-                                  "collect.episodes_per_round=3"])
+    cfg = OmegaConf.from_dotlist(
+        [
+            *TINY,
+            f"run_dir={run_dir}",
+            "rounds=1",
+            "eval.every=0",
+            "logger.mode=disabled",
+            "collect.episodes_per_round=3",
+        ]
+    )
     return OmegaConf.merge(cfg, OmegaConf.create(over))
 
 
@@ -237,13 +307,19 @@ def test_worker_failure_drops_and_counts_the_episode(tmp_path, mode):
     bad = round_specs(0, 0, 3)[1]
     cfg = _tiny_trainer_cfg(tmp_path / "run", collect={"workers": 1, "max_worker_restarts": 2})
     lines: list[str] = []
-    tr = ContinualTrainer(cfg, env_kwargs={"scenario_factory": functools.partial(flaky_factory, bad_seed=bad.seed,
-                                                                                 mode=mode)},
-                          print_fn=lines.append)
+    tr = ContinualTrainer(
+        cfg,
+        env_kwargs={
+            "scenario_factory": functools.partial(flaky_factory, bad_seed=bad.seed, mode=mode)
+        },
+        print_fn=lines.append,
+    )
     summary = tr.run()
     assert summary["rounds"] == 1
     assert summary["dropped_episodes"] >= 1
-    assert summary["history"][0]["episodes"] == 3 - summary["dropped_episodes"] >= 1  # the run went on
+    assert (
+        summary["history"][0]["episodes"] == 3 - summary["dropped_episodes"] >= 1
+    )  # the run went on
     episodes = set(tr.rb.storage.get(torch.arange(len(tr.rb))).get(("meta", "episode")).tolist())
     assert 1 not in episodes  # the failed episode left nothing behind
     assert 0 in episodes or 2 in episodes
@@ -252,9 +328,17 @@ def test_worker_failure_drops_and_counts_the_episode(tmp_path, mode):
 
 def test_ray_backend_on_a_local_instance(tmp_path):
     import ray  # noqa: F401  (the [ray] extra: `make test` installs it; missing ray fails here)
+
     run_dir = tmp_path / "run"
-    res = run_script(run_dir, "rounds=1", "collect.backend=ray", "collect.workers=1",
-                     "collect.episodes_per_round=1", "eval.every=0", "logger.mode=disabled")
+    res = run_script(
+        run_dir,
+        "rounds=1",
+        "collect.backend=ray",
+        "collect.workers=1",
+        "collect.episodes_per_round=1",
+        "eval.every=0",
+        "logger.mode=disabled",
+    )
     assert res.returncode == 0, res.stderr[-3000:]
     summary = json.loads((run_dir / "summary.json").read_text())
     assert summary["history"][0]["episodes"] == 1 and summary["samples_written"] > 0

@@ -20,29 +20,54 @@ from caps_rl.train.offline import CollectRunConfig, collect_dataset
 
 ROOT = Path(__file__).resolve().parents[2]
 TINY = [
-    "model.encoder.d_model=32", "model.encoder.n_heads=2", "model.encoder.n_layers=1",
-    "model.encoder.subgraph_layers=2", "model.encoder.dim_feedforward=64", "model.decoder.hidden=32",
-    "model.decoder.target_hidden=32", "model.decoder.n_top_targets=4", "model.vq.recon_hidden=32",
-    "sampler.num_clusters=4", "stage1.steps=3", "stage1.batch_size=8", "stage2.batch_size=8",
-    "threads=1", "progress=false",
+    "model.encoder.d_model=32",
+    "model.encoder.n_heads=2",
+    "model.encoder.n_layers=1",
+    "model.encoder.subgraph_layers=2",
+    "model.encoder.dim_feedforward=64",
+    "model.decoder.hidden=32",
+    "model.decoder.target_hidden=32",
+    "model.decoder.n_top_targets=4",
+    "model.vq.recon_hidden=32",
+    "sampler.num_clusters=4",
+    "stage1.steps=3",
+    "stage1.batch_size=8",
+    "stage2.batch_size=8",
+    "threads=1",
+    "progress=false",
 ]
-COLLECT = ["suite=train_mix", "episodes=2", "seed=3", "workers=0", "max_episode_s=3.0", "progress=false"]
+COLLECT = [
+    "suite=train_mix",
+    "episodes=2",
+    "seed=3",
+    "workers=0",
+    "max_episode_s=3.0",
+    "progress=false",
+]
 
 pytestmark = pytest.mark.slow
 
 
 def run(script: str, *args: str, ok: bool = True) -> subprocess.CompletedProcess:
     env = {**os.environ, "OMP_NUM_THREADS": "1", "WANDB_MODE": "disabled"}
-    proc = subprocess.run([sys.executable, str(ROOT / "scripts" / script), *args], cwd=ROOT, env=env,
-                          capture_output=True, text=True, timeout=600)
+    proc = subprocess.run(
+        [sys.executable, str(ROOT / "scripts" / script), *args],
+        cwd=ROOT,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
     if ok and proc.returncode != 0:
-        raise AssertionError(f"{script} failed ({proc.returncode}):\n{proc.stdout[-3000:]}\n{proc.stderr[-3000:]}")
+        raise AssertionError(
+            f"{script} failed ({proc.returncode}):\n{proc.stdout[-3000:]}\n{proc.stderr[-3000:]}"
+        )
     return proc
 
 
 def summary(proc: subprocess.CompletedProcess) -> dict:
     out = proc.stdout
-    return json.loads(out[out.index("{"):])
+    return json.loads(out[out.index("{") :])
 
 
 def test_collect_train_offline_evaluate(tmp_path):
@@ -50,24 +75,61 @@ def test_collect_train_offline_evaluate(tmp_path):
     first = summary(run("collect.py", *COLLECT, f"output={data}"))
     assert first["episodes_done"] == 2 and first["samples"] > 0 and not first["resumed"]
     # the same command again: nothing left to do (resumed); another config: refused (the script exits 2)
-    same = CollectRunConfig(output=str(data), suite="train_mix", episodes=2, seed=3, workers=0,
-                            max_episode_s=3.0, progress=False)
+    same = CollectRunConfig(
+        output=str(data),
+        suite="train_mix",
+        episodes=2,
+        seed=3,
+        workers=0,
+        max_episode_s=3.0,
+        progress=False,
+    )
     again = collect_dataset(same)
-    assert again["resumed"] and again["samples"] == first["samples"] and again["this_run"]["episodes"] == 0
+    assert (
+        again["resumed"]
+        and again["samples"] == first["samples"]
+        and again["this_run"]["episodes"] == 0
+    )
     with pytest.raises(ValueError, match="overwrite=true"):
         collect_dataset(dataclasses.replace(same, episodes=3))
 
-    trained = summary(run("train_offline.py", f"data={data}", "sampler=caps", "steps=3", f"output={run_dir}", *TINY))
+    trained = summary(
+        run(
+            "train_offline.py",
+            f"data={data}",
+            "sampler=caps",
+            "steps=3",
+            f"output={run_dir}",
+            *TINY,
+        )
+    )
     assert trained["stage1"]["steps"] == 3 and trained["stage2"]["steps"] == 3
     ckpt = torch.load(run_dir / "checkpoint.pt", weights_only=False)
-    for key in ("planner", "planner_cfg", "optimizer", "stage1", "config", "counters", "sampler", "cluster_ids"):
+    for key in (
+        "planner",
+        "planner_cfg",
+        "optimizer",
+        "stage1",
+        "config",
+        "counters",
+        "sampler",
+        "cluster_ids",
+    ):
         assert key in ckpt, key
     assert ckpt["counters"]["samples"] == first["samples"]
     assert int(ckpt["cluster_ids"].min()) >= 0  # every sample labelled by stage I
     assert (run_dir / "stats.json").is_file() and (run_dir / "config.yaml").is_file()
 
-    run("evaluate.py", "policy=checkpoint", f"checkpoint={run_dir / 'checkpoint.pt'}", "suite=quick", "limit=1",
-        "workers=0", "progress=false", f"output={results}")
+    run(
+        "evaluate.py",
+        "policy=checkpoint",
+        f"checkpoint={run_dir / 'checkpoint.pt'}",
+        "suite=quick",
+        "limit=1",
+        "workers=0",
+        "progress=false",
+        f"output={results}",
+    )
     rows = json.loads(results.read_text())
     assert rows["overall"]["n"] == 1 and len(rows["scenarios"]) == 1
 

@@ -33,8 +33,17 @@ class StraightScenario:
     ACCEL_RANGE = (-8.0, 4.0)  # [m/s2]
     STEER_RANGE = (-math.pi / 6, math.pi / 6)  # [rad]
 
-    def __init__(self, spec=FakeSpec(), objects=(), ego_speed=20.0, ego_lane=1, lanes=3,
-                 route_length_m=100.0, time_limit_s=8.0, speed_limit=25.0):
+    def __init__(
+        self,
+        spec=FakeSpec(),
+        objects=(),
+        ego_speed=20.0,
+        ego_lane=1,
+        lanes=3,
+        route_length_m=100.0,
+        time_limit_s=8.0,
+        speed_limit=25.0,
+    ):
         self.spec = spec
         self._objects = list(objects)
         self._ego_speed = ego_speed
@@ -47,7 +56,9 @@ class StraightScenario:
         self.reset()
 
     def reset(self) -> None:
-        net = RoadNetwork.straight_road_network(lanes=self._lanes, length=1000.0, speed_limit=self._speed_limit)
+        net = RoadNetwork.straight_road_network(
+            lanes=self._lanes, length=1000.0, speed_limit=self._speed_limit
+        )
         self.road = Road(network=net, np_random=np.random.RandomState(self.spec.seed))
         lane_y = LANE_WIDTH * self._ego_lane
         self.ego = Vehicle(self.road, [0.0, lane_y], heading=0.0, speed=self._ego_speed)
@@ -88,8 +99,11 @@ class StraightScenario:
         offroad = not self.ego.on_road
         timeout = not completed and self.time_s >= self.time_limit_s - 1e-9
         return {
-            "completed": completed, "collided_vehicle": vehicle, "collided_static": static,
-            "offroad": offroad, "timeout": timeout,
+            "completed": completed,
+            "collided_vehicle": vehicle,
+            "collided_static": static,
+            "offroad": offroad,
+            "timeout": timeout,
             "done": completed or crashed or timeout,
         }
 

@@ -20,8 +20,9 @@ from caps_rl.eval.policies import (
 
 
 def test_leader_ttc_geometry():
-    sc = StraightScenario(objects=[("vehicle", 50.0, 1, 10.0), ("vehicle", 20.0, 2, 0.0),
-                                   ("vehicle", -20.0, 1, 30.0)])
+    sc = StraightScenario(
+        objects=[("vehicle", 50.0, 1, 10.0), ("vehicle", 20.0, 2, 0.0), ("vehicle", -20.0, 1, 30.0)]
+    )
     sc.reset()
     # lead 50 m ahead (centre to centre), both 5 m long: gap 45 m, closing 20 - 10 = 10 m/s
     assert cl.leader_ttc(sc) == pytest.approx(4.5)
@@ -76,7 +77,9 @@ def test_constant_velocity_hits_obstacle_and_is_penalised():
 
 def test_idm_stops_behind_stopped_car_and_restores_road():
     # single lane: IDM must brake to a stop behind a stopped car (no lane change possible)
-    factory = straight(objects=[("vehicle", 90.0, 0, 0.0)], lanes=1, ego_lane=0, route_length_m=200.0)
+    factory = straight(
+        objects=[("vehicle", 90.0, 0, 0.0)], lanes=1, ego_lane=0, route_length_m=200.0
+    )
     log = cl.run_episode(FakeSpec(), IDMDriver(), scenario_factory=factory)
     assert log.n_vehicle_collisions == 0
     assert log.timeout and not log.completed
@@ -86,7 +89,9 @@ def test_idm_stops_behind_stopped_car_and_restores_road():
 
 
 def test_idm_changes_lane_around_stopped_car():
-    factory = straight(objects=[("vehicle", 120.0, 1, 0.0)], route_length_m=250.0, time_limit_s=15.0)
+    factory = straight(
+        objects=[("vehicle", 120.0, 1, 0.0)], route_length_m=250.0, time_limit_s=15.0
+    )
     sc = factory(FakeSpec())
     sc.reset()
     drv = IDMDriver()
@@ -153,7 +158,11 @@ class _Boom:
 def test_suite_records_error_rows_and_keeps_order():
     specs = [FakeSpec("straight", 0), FakeSpec("straight", 1), FakeSpec("other", 2)]
     rows = cl.run_suite(specs, _Boom, workers=1, progress=False, scenario_factory=straight())
-    assert [(r["family"], r["seed"]) for r in rows] == [("straight", 0), ("straight", 1), ("other", 2)]
+    assert [(r["family"], r["seed"]) for r in rows] == [
+        ("straight", 0),
+        ("straight", 1),
+        ("other", 2),
+    ]
     assert rows[0]["status"] == "ok" and rows[0]["success"]
     assert rows[1]["status"] == "error" and "driver exploded" in rows[1]["error"]
     assert rows[2]["status"] == "ok"
@@ -180,7 +189,12 @@ def test_real_scenario_expert_log_is_consistent_and_reproducible():
     spec = _first("stalled_vehicle")
     log = cl.run_episode(spec, make_driver("expert"))
     n = len(log.t)
-    assert n >= 2 and log.family == "stalled_vehicle" and log.seed == spec.seed and log.policy == "expert"
+    assert (
+        n >= 2
+        and log.family == "stalled_vehicle"
+        and log.seed == spec.seed
+        and log.policy == "expert"
+    )
     np.testing.assert_allclose(np.diff(log.t), 0.1, atol=1e-9)
     assert log.completed or log.timeout or log.n_vehicle_collisions + log.n_static_collisions > 0
     assert np.all(np.diff(np.maximum.accumulate(log.progress_m)) >= 0)
@@ -193,7 +207,9 @@ def test_real_scenario_expert_log_is_consistent_and_reproducible():
 
 
 def test_real_scenario_constant_velocity_hits_the_stalled_car():
-    row = m.episode_metrics(cl.run_episode(_first("stalled_vehicle"), make_driver("constant_velocity")))
+    row = m.episode_metrics(
+        cl.run_episode(_first("stalled_vehicle"), make_driver("constant_velocity"))
+    )
     assert row["vehicle_collisions"] == 1 and not row["success"]
     assert row["ip"] == pytest.approx(0.60) and row["min_ttc_s"] == 0.0
 
@@ -224,7 +240,9 @@ def test_planner_checkpoint_drives_closed_loop(tmp_path):
     from caps_rl.models.planner import Planner, PlannerConfig
     from caps_rl.train.stage2 import planner_entries, save_checkpoint
 
-    path = save_checkpoint(tmp_path / "planner.pt", planner_entries(Planner(PlannerConfig()).eval()))
+    path = save_checkpoint(
+        tmp_path / "planner.pt", planner_entries(Planner(PlannerConfig()).eval())
+    )
     row = cl.evaluate_spec(_first("stalled_vehicle"), "checkpoint", {"checkpoint": str(path)})
     assert row["status"] == "ok", row.get("traceback")
     assert row["policy"] == "checkpoint" and row["steps"] > 0

@@ -17,7 +17,11 @@ SCRIPT = ROOT / "scripts" / "evaluate.py"
 def run_script(*args: str, timeout: float = 300) -> subprocess.CompletedProcess:
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
     return subprocess.run(
-        [sys.executable, str(SCRIPT), *args], cwd=ROOT, env=env, capture_output=True, text=True,
+        [sys.executable, str(SCRIPT), *args],
+        cwd=ROOT,
+        env=env,
+        capture_output=True,
+        text=True,
         timeout=timeout,
     )
 
@@ -28,8 +32,9 @@ def test_evaluate_two_scenarios_json_and_worker_determinism(tmp_path):
     from caps_rl.eval.report import select_specs
 
     out = tmp_path / "results.json"
-    proc = run_script("policy=expert", "suite=quick", "limit=2", "workers=2", f"output={out}",
-                      "progress=false")
+    proc = run_script(
+        "policy=expert", "suite=quick", "limit=2", "workers=2", f"output={out}", "progress=false"
+    )
     assert proc.returncode == 0, proc.stderr
     assert "overall" in proc.stdout and "DS" in proc.stdout
     res = json.loads(out.read_text())
@@ -38,8 +43,17 @@ def test_evaluate_two_scenarios_json_and_worker_determinism(tmp_path):
     assert len(rows) == 2 and all(r["status"] == "ok" for r in rows), rows
     assert res["overall"]["n"] == 2
     fields = set(res["overall"])
-    assert fields >= {"ds", "sr", "rc", "collisions", "offroad", "timeouts", "completion_time_s",
-                      "min_ttc_s", "comfort"}
+    assert fields >= {
+        "ds",
+        "sr",
+        "rc",
+        "collisions",
+        "offroad",
+        "timeouts",
+        "completion_time_s",
+        "min_ttc_s",
+        "comfort",
+    }
     for fam, summary in res["families"].items():
         assert set(summary) == fields
         assert summary["n"] == sum(r["family"] == fam for r in rows)

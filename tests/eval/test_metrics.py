@@ -73,7 +73,14 @@ def test_route_completion_is_furthest_progress_over_length():
 
 @pytest.mark.parametrize(
     ("n_vehicle", "n_static", "expected"),
-    [(1, 0, 0.60), (2, 0, 0.36), (0, 1, 0.65), (0, 2, 0.65**2), (1, 1, 0.60 * 0.65), (3, 2, 0.6**3 * 0.65**2)],
+    [
+        (1, 0, 0.60),
+        (2, 0, 0.36),
+        (0, 1, 0.65),
+        (0, 2, 0.65**2),
+        (1, 1, 0.60 * 0.65),
+        (3, 2, 0.6**3 * 0.65**2),
+    ],
 )
 def test_collision_penalties_multiply(n_vehicle, n_static, expected):
     log = make_log(n_vehicle_collisions=n_vehicle, n_static_collisions=n_static)
@@ -108,7 +115,11 @@ def test_all_penalties_combine():
     off = np.zeros(101, bool)
     off[91:] = True  # 10 %
     log = make_log(
-        offroad=off, n_vehicle_collisions=1, n_static_collisions=1, completed=False, timeout=True,
+        offroad=off,
+        n_vehicle_collisions=1,
+        n_static_collisions=1,
+        completed=False,
+        timeout=True,
         route_length_m=400.0,
     )
     ip = 0.60 * 0.65 * 0.90 * 0.70
@@ -130,7 +141,9 @@ def test_ds_is_rc_times_ip(seed):
         timeout=bool(rng.integers(0, 2)),
         route_length_m=float(rng.uniform(50, 300)),
     )
-    assert m.driving_score(log) == pytest.approx(m.route_completion(log) * m.infraction_penalty(log))
+    assert m.driving_score(log) == pytest.approx(
+        m.route_completion(log) * m.infraction_penalty(log)
+    )
     assert 0.0 <= m.driving_score(log) <= 1.0
 
 
@@ -228,7 +241,10 @@ def test_aggregate_overall_and_per_family():
     cruise = rows_for("cruise", [make_log(), make_log(n_vehicle_collisions=1)])
     rare = rows_for(
         "hard_brake",
-        [make_log(completed=False, timeout=True, route_length_m=200.0), make_log(ttc=np.full(101, 1.0))],
+        [
+            make_log(completed=False, timeout=True, route_length_m=200.0),
+            make_log(ttc=np.full(101, 1.0)),
+        ],
     )
     rows = cruise + rare + [m.error_row("hard_brake", 9, "expert", "RuntimeError: boom")]
     agg = m.aggregate(rows, family_order=("cruise", "dense", "hard_brake"))

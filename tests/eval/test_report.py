@@ -28,7 +28,10 @@ def test_defaults_are_valid():
 @pytest.mark.parametrize(
     ("kw", "pattern"),
     [
-        ({"policy": "nope"}, r"unknown policy 'nope'; valid policies: expert, idm, constant_velocity"),
+        (
+            {"policy": "nope"},
+            r"unknown policy 'nope'; valid policies: expert, idm, constant_velocity",
+        ),
         ({"suite": "nope"}, r"unknown suite 'nope'; valid suites: .*bench220"),
         ({"families": ["cruise", "nope"]}, r"unknown family 'nope'; valid families: .*cut_in"),
         ({"families": []}, r"families=\[\] selects nothing"),
@@ -72,8 +75,19 @@ def test_schema_rejects_unknown_keys_and_bad_types():
 
 
 def test_unknown_override_keys():
-    assert unknown_override_keys(["policy=idm", "families=[cruise]", "hydra.run.dir=.", "foo=1",
-                                  "+bar=2", "-cn", "evaluate", "--help", "limit"]) == ["foo", "bar"]
+    assert unknown_override_keys(
+        [
+            "policy=idm",
+            "families=[cruise]",
+            "hydra.run.dir=.",
+            "foo=1",
+            "+bar=2",
+            "-cn",
+            "evaluate",
+            "--help",
+            "limit",
+        ]
+    ) == ["foo", "bar"]
 
 
 def _result():
@@ -87,7 +101,9 @@ def test_table_lists_families_and_overall():
     text = format_table(_result(), "title")
     lines = text.splitlines()
     assert lines[0] == "title"
-    assert "DS" in lines[1] and "SR%" in lines[1] and "minTTC[s]" in lines[1] and "comf%" in lines[1]
+    assert (
+        "DS" in lines[1] and "SR%" in lines[1] and "minTTC[s]" in lines[1] and "comf%" in lines[1]
+    )
     assert any(line.startswith("cruise") for line in lines)
     assert lines[-1].startswith("overall")
 

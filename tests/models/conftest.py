@@ -217,5 +217,3 @@ def make_scene_batch(
 def make_scene():
     """The ``make_scene_batch`` factory (fixtures keep tests free of conftest imports)."""
     return make_scene_batch
-
-

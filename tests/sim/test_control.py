@@ -120,7 +120,9 @@ def test_follows_a_lane_change(v, duration):
         t = np.asarray(t, dtype=float)
         u = np.clip((t - t0) / duration, 0.0, 1.0)
         y = -4.0 * (1.0 - np.cos(np.pi * u)) / 2.0
-        dy = np.where((t > t0) & (t < t0 + duration), -2.0 * np.pi / duration * np.sin(np.pi * u), 0.0)
+        dy = np.where(
+            (t > t0) & (t < t0 + duration), -2.0 * np.pi / duration * np.sin(np.pi * u), 0.0
+        )
         return v * t, y, np.arctan2(dy, v), _const(v)(t)
 
     err, v_err, sc, start = _drive(ref, 6.0, v)

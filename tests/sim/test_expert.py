@@ -15,7 +15,13 @@ from caps_rl.sim.scenarios import Scenario, ScenarioSpec
 REPLAN_EVERY = 2  # [steps] 0.2 s
 
 
-def _drive(sc: Scenario, expert: Expert | None = None, duration_s: float | None = None, keep_empty=False, on_plan=None):
+def _drive(
+    sc: Scenario,
+    expert: Expert | None = None,
+    duration_s: float | None = None,
+    keep_empty=False,
+    on_plan=None,
+):
     """Expert + Tracker closed loop until done (or duration_s); returns the decisions made."""
     expert = Expert() if expert is None else expert
     tr = Tracker(accel_range=sc.ACCEL_RANGE, steer_range=sc.STEER_RANGE)
@@ -81,7 +87,9 @@ def test_plan_does_not_change_the_scenario():
     before = [(v.position.copy(), v.speed) for v in sc.road.vehicles]
     Expert().plan(sc)
     after = [(v.position, v.speed) for v in sc.road.vehicles]
-    assert all(np.array_equal(a[0], b[0]) and a[1] == b[1] for a, b in zip(before, after, strict=True))
+    assert all(
+        np.array_equal(a[0], b[0]) and a[1] == b[1] for a, b in zip(before, after, strict=True)
+    )
 
 
 # -- behaviour ----------------------------------------------------------------------------------
@@ -94,7 +102,11 @@ def test_stops_before_an_obstacle():
     decisions = _drive(sc, Expert(lane_changes=False), duration_s=12.0)
     assert not _collided(sc)
     assert sc.ego.speed < 0.1
-    gap = lane.local_coordinates(ob.position)[0] - lane.local_coordinates(sc.ego.position)[0] - 0.5 * (ob.LENGTH + sc.ego.LENGTH)
+    gap = (
+        lane.local_coordinates(ob.position)[0]
+        - lane.local_coordinates(sc.ego.position)[0]
+        - 0.5 * (ob.LENGTH + sc.ego.LENGTH)
+    )
     assert 0.5 < gap < 15.0
     assert all(d.lane_offset == 0 for d in decisions)
 
@@ -121,7 +133,9 @@ def test_stops_behind_a_stalled_vehicle_when_the_next_lanes_are_not_free():
     for i in range(len(net.graph[_from][_to])):  # walls of wrecks in every other lane
         if i != stalled_id:
             lane = net.get_lane((_from, _to, i))
-            sc.road.objects.append(StaticObstacle(sc.road, lane.position(s_car, 0.0), lane.heading_at(s_car)))
+            sc.road.objects.append(
+                StaticObstacle(sc.road, lane.position(s_car, 0.0), lane.heading_at(s_car))
+            )
     decisions = _drive(sc, duration_s=14.0)
     assert not _collided(sc)
     assert sc.ego.speed < 0.1
@@ -129,8 +143,16 @@ def test_stops_behind_a_stalled_vehicle_when_the_next_lanes_are_not_free():
     assert any(d.critical for d in decisions)
 
 
-@pytest.mark.parametrize("family, seed", [("cruise", 1000004), ("merge", 1000000), ("exit", 1000001),
-                                          ("roundabout", 1000002), ("intersection", 1000003)])
+@pytest.mark.parametrize(
+    "family, seed",
+    [
+        ("cruise", 1000004),
+        ("merge", 1000000),
+        ("exit", 1000001),
+        ("roundabout", 1000002),
+        ("intersection", 1000003),
+    ],
+)
 def test_never_collides_on_an_empty_road(family, seed):
     sc = _emptied(family, seed)
     speeds = []
@@ -159,8 +181,15 @@ def _find_seed(family: str, last_node: str) -> int:
 
 @pytest.mark.parametrize(
     "family, last_node",
-    [("exit", None), ("roundabout", "exr"), ("roundabout", "nxr"), ("roundabout", "wxr"),
-     ("intersection", "o1"), ("intersection", "o2"), ("intersection", "o3")],
+    [
+        ("exit", None),
+        ("roundabout", "exr"),
+        ("roundabout", "nxr"),
+        ("roundabout", "wxr"),
+        ("intersection", "o1"),
+        ("intersection", "o2"),
+        ("intersection", "o3"),
+    ],
 )
 def test_plans_are_on_the_route(family, last_node):
     """Takes the exit, leaves the roundabout at the route's exit, turns where the route turns."""
@@ -242,7 +271,12 @@ def test_cached_lane_paths_match_the_rebuilt_lane_sequences(family):
     cache = _cache_for(net)
     s_t = np.linspace(0.0, 60.0, 41)
     compared = 0
-    for index in [(f, t, i) for f, tos in net.graph.items() for t, lanes in tos.items() for i in range(len(lanes))]:
+    for index in [
+        (f, t, i)
+        for f, tos in net.graph.items()
+        for t, lanes in tos.items()
+        for i in range(len(lanes))
+    ]:
         lanes, cur = [index], index
         while len(lanes) < 4:  # the lanes an agent without a route follows (the straightest road)
             nxt = Expert._agent_next_road(cache, cur, [])
@@ -254,7 +288,15 @@ def test_cached_lane_paths_match_the_rebuilt_lane_sequences(family):
         lane = net.get_lane(index)
         stations = _lane_s_samples(lane, len(cache.lane_points(index)))
         # before the lane, on it, exactly on and just before samples (a dropped first point), past it
-        for s0 in (-3.0, 0.0, *stations[:3], stations[1] - 1e-7, lane.length / 3, stations[-1], lane.length + 2.0):
+        for s0 in (
+            -3.0,
+            0.0,
+            *stations[:3],
+            stations[1] - 1e-7,
+            lane.length / 3,
+            stations[-1],
+            lane.length + 2.0,
+        ):
             got = _agent_path(cache, tuple(lanes), float(s0), s_t)
             pts = _sequence_points(cache, lanes, float(s0))
             if len(pts) < 2:
@@ -281,9 +323,13 @@ def test_array_helpers_match_the_numpy_functions_they_replace_bit_for_bit():
         np.testing.assert_array_equal(_unwrap(h), np.unwrap(h, axis=1))
         assert np.array_equal(np.signbit(_unwrap(h)), np.signbit(np.unwrap(h, axis=1)))
     x = rng.normal(size=(3, 201))
-    np.testing.assert_array_equal(_circular_mean3(x), (x + np.roll(x, 1, axis=1) + np.roll(x, -1, axis=1)) / 3.0)
+    np.testing.assert_array_equal(
+        _circular_mean3(x), (x + np.roll(x, 1, axis=1) + np.roll(x, -1, axis=1)) / 3.0
+    )
     arc = np.concatenate([[0.0], np.cumsum(rng.uniform(0.5, 2.0, size=30))])
-    s = np.concatenate([[-1.0, 0.0, arc[-1], arc[-1] + 3.0], arc[1:-1], rng.uniform(0.0, arc[-1], size=50)])
+    s = np.concatenate(
+        [[-1.0, 0.0, arc[-1], arc[-1] + 3.0], arc[1:-1], rng.uniform(0.0, arc[-1], size=50)]
+    )
     values = rng.normal(size=len(arc) - 1)
     want = values[np.clip(np.searchsorted(arc, s, side="right") - 1, 0, len(values) - 1)]
     np.testing.assert_array_equal(_seg_value(values, arc, s), want)

@@ -37,8 +37,18 @@ def test_stage1_trains_then_labels_the_whole_buffer(tmp_path):
     stats = run_stage1(model, rb, cfg, optimizer=optimizer, strategy=strategy)
     after = eval_loss(model, probe)
     assert after < 0.8 * before, (before, after)
-    for key in ("loss", "vq_loss", "perplexity", "live_codes", "restarts", "samples_per_s",
-                "clusters_used", "buffer_perplexity", "loss_first", "loss_last"):
+    for key in (
+        "loss",
+        "vq_loss",
+        "perplexity",
+        "live_codes",
+        "restarts",
+        "samples_per_s",
+        "clusters_used",
+        "buffer_perplexity",
+        "loss_first",
+        "loss_last",
+    ):
         assert key in stats and isinstance(stats[key], (int, float)), key
     assert 1 <= stats["live_codes"] <= 8 and stats["samples_per_s"] > 0
     ids = stored_column(rb, "cluster_id")
@@ -48,7 +58,13 @@ def test_stage1_trains_then_labels_the_whole_buffer(tmp_path):
     assert sum(strategy.sampler.stats()["cluster_counts"]) == 160
     # warm start: same model and optimiser go on (the quantiser's step counter keeps counting)
     steps_before = int(model.vq.steps)
-    run_stage1(model, rb, dict(steps=3, batch_size=16, progress=False), optimizer=optimizer, strategy=strategy)
+    run_stage1(
+        model,
+        rb,
+        dict(steps=3, batch_size=16, progress=False),
+        optimizer=optimizer,
+        strategy=strategy,
+    )
     assert int(model.vq.steps) == steps_before + 3
 
 

@@ -37,12 +37,27 @@ def test_stage2_reduces_the_imitation_loss(tmp_path):
     with torch.no_grad():
         before = float(planner(probe)["loss"])
     opt = torch.optim.AdamW(planner.parameters(), lr=3e-3)
-    stats = run_stage2(planner, opt, rb, Stage2RunConfig(steps=40, batch_size=32, progress=False), strategy=strategy)
+    stats = run_stage2(
+        planner,
+        opt,
+        rb,
+        Stage2RunConfig(steps=40, batch_size=32, progress=False),
+        strategy=strategy,
+    )
     with torch.no_grad():
         after = float(planner(probe)["loss"])
     assert after < 0.8 * before, (before, after)
-    for key in ("loss", "loss_first", "loss_last", "samples_per_s", "sample_s", "train_s",
-                "draw/rare_share", "draw/critical_share", "draw/family_share/cruise"):
+    for key in (
+        "loss",
+        "loss_first",
+        "loss_last",
+        "samples_per_s",
+        "sample_s",
+        "train_s",
+        "draw/rare_share",
+        "draw/critical_share",
+        "draw/family_share/cruise",
+    ):
         assert key in stats, key
     assert stats["draw/draws"] == 40 * 32
 
@@ -52,7 +67,9 @@ def test_caps_draws_critical_frames_more_often_than_uniform(tmp_path):
     for name in ("uniform", "caps"):
         strategy, rb, td = filled(tmp_path, name)
         planner = Planner(tiny_planner_config())
-        stats = run_stage2(planner, None, rb, dict(steps=10, batch_size=50, progress=False), strategy=strategy)
+        stats = run_stage2(
+            planner, None, rb, dict(steps=10, batch_size=50, progress=False), strategy=strategy
+        )
         shares[name] = stats["draw/critical_share"]
     base = float(td["meta", "critical"].float().mean())
     assert abs(shares["uniform"] - base) < 0.1
@@ -62,10 +79,17 @@ def test_caps_draws_critical_frames_more_often_than_uniform(tmp_path):
 def test_importance_weights_are_applied_when_the_sampler_gives_them(tmp_path):
     strategy, rb, _ = filled(tmp_path, "caps", beta=1.0)
     planner = Planner(tiny_planner_config())
-    weighted = run_stage2(planner, None, rb, dict(steps=3, batch_size=32, progress=False), strategy=strategy)
+    weighted = run_stage2(
+        planner, None, rb, dict(steps=3, batch_size=32, progress=False), strategy=strategy
+    )
     assert weighted["draw/mean_weight"] < 0.99
-    plain = run_stage2(planner, None, rb, dict(steps=3, batch_size=32, progress=False, use_weights=False),
-                       strategy=strategy)
+    plain = run_stage2(
+        planner,
+        None,
+        rb,
+        dict(steps=3, batch_size=32, progress=False, use_weights=False),
+        strategy=strategy,
+    )
     assert plain["draw/mean_weight"] == 1.0
 
 
@@ -84,7 +108,9 @@ def test_per_priorities_are_updated_every_step(tmp_path):
 
 def test_planner_checkpoint_round_trip(tmp_path):
     planner = Planner(tiny_planner_config()).eval()
-    path = save_checkpoint(tmp_path / "ckpt" / "planner.pt", {**planner_entries(planner), "extra": 1})
+    path = save_checkpoint(
+        tmp_path / "ckpt" / "planner.pt", {**planner_entries(planner), "extra": 1}
+    )
     loaded = load_planner(path)
     td = synthetic_scenes(4).select(*PLANNER_KEYS)
     assert torch.allclose(loaded.plan(td), planner.plan(td))

@@ -23,7 +23,13 @@ from caps_rl.train.trainer import ContinualTrainer, eval_specs, round_specs
 
 ROOT = Path(__file__).resolve().parents[2]
 TINY_MODEL = {
-    "encoder": {"d_model": 16, "n_heads": 2, "n_layers": 1, "subgraph_layers": 1, "dim_feedforward": 32},
+    "encoder": {
+        "d_model": 16,
+        "n_heads": 2,
+        "n_layers": 1,
+        "subgraph_layers": 1,
+        "dim_feedforward": 32,
+    },
     "decoder": {"hidden": 16, "target_hidden": 16, "n_top_targets": 4, "map_point_stride": 4},
     "vq": {"n_codes": 8, "dead_after": 5, "restart_buffer": 256},
 }
@@ -40,7 +46,9 @@ def _merge(base: dict, over: dict) -> dict:
 
 def tiny_cfg(run_dir, **over) -> dict:
     cfg = {
-        "rounds": 3, "run_dir": str(run_dir), "progress": False,
+        "rounds": 3,
+        "run_dir": str(run_dir),
+        "progress": False,
         "collect": {"workers": 0, "episodes_per_round": 1},
         "buffer": {"capacity": 50},
         "sampler": {"name": "caps", "num_clusters": 8},
@@ -97,7 +105,11 @@ def fake_round(tr: ContinualTrainer, r: int, n: int = 20) -> None:
 def buffer_view(tr: ContinualTrainer) -> dict:
     st = tr.rb.storage.get(torch.arange(len(tr.rb)))
     return {
-        "pairs": list(zip(st.get(("meta", "episode")).tolist(), st.get(("meta", "step")).tolist(), strict=True)),
+        "pairs": list(
+            zip(
+                st.get(("meta", "episode")).tolist(), st.get(("meta", "step")).tolist(), strict=True
+            )
+        ),
         "cluster_id": st.get("cluster_id").tolist(),
         "plan": st.get("expert_plan").clone(),
     }
@@ -143,7 +155,9 @@ def test_defaults_are_valid_and_typed():
 
 
 def _script():
-    spec = importlib.util.spec_from_file_location("continual_train_script", ROOT / "scripts" / "continual_train.py")
+    spec = importlib.util.spec_from_file_location(
+        "continual_train_script", ROOT / "scripts" / "continual_train.py"
+    )
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
     return mod
@@ -179,7 +193,12 @@ def test_beta_schedules_start_with_the_expert():
     for schedule in ("constant", "linear", "exponential"):
         assert beta_at(BetaConfig(schedule=schedule), 0) == 1.0
     assert beta_at(BetaConfig("constant", value=0.3), 5) == 0.3
-    assert [beta_at(BetaConfig("linear", decay_rounds=4), r) for r in (1, 2, 4, 9)] == [0.75, 0.5, 0.0, 0.0]
+    assert [beta_at(BetaConfig("linear", decay_rounds=4), r) for r in (1, 2, 4, 9)] == [
+        0.75,
+        0.5,
+        0.0,
+        0.0,
+    ]
     assert beta_at(BetaConfig("exponential", decay=0.5), 3) == 0.125
     assert beta_at(BetaConfig("exponential", decay=0.5, min=0.2), 3) == 0.2
 
