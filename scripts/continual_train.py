@@ -5,7 +5,9 @@
 
 Config: configs/continual_train.yaml on the schema caps_rl/config.py::TrainConfig. An unknown key or a
 wrong type exits (Hydra, status 1) naming the key; an out-of-range value or an impossible resume exits
-with status 2 naming the key; both before anything is written.
+with status 2 naming the key; both before anything is written. SIGTERM / Ctrl-C stop at the next
+safe point and exit with 128 + the signal number; a failed write (a full disk) exits with status 1
+and one line; in both cases the same command resumes after the last complete round.
 """
 
 from __future__ import annotations
@@ -20,20 +22,28 @@ from caps_rl.config import ConfigError, register
 
 CONFIG_DIR = str(Path(__file__).resolve().parents[1] / "configs")
 EXIT_BAD_INPUT = 2
+EXIT_IO_ERROR = 1
 
 register()
 
 
 @hydra.main(version_base=None, config_path=CONFIG_DIR, config_name="continual_train")
 def main(cfg: DictConfig) -> None:
-    from caps_rl.train.trainer import ContinualTrainer
+    from caps_rl.stops import StopRequested
+    from caps_rl.train.trainer import ContinualTrainer, RunIOError
 
     try:
         trainer = ContinualTrainer(cfg)
     except ConfigError as exc:
         print(f"continual_train.py: config error: {exc}", file=sys.stderr)
         sys.exit(EXIT_BAD_INPUT)
-    trainer.run()
+    try:
+        trainer.run()
+    except StopRequested as exc:  # SIGTERM / Ctrl-C: stopped cleanly, resumable
+        sys.exit(exc.exit_code)
+    except RunIOError as exc:  # a full disk, a failed write: nothing committed is lost
+        print(f"continual_train.py: error: {exc}", file=sys.stderr)
+        sys.exit(EXIT_IO_ERROR)
 
 
 if __name__ == "__main__":

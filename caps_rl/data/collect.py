@@ -63,6 +63,7 @@ from torchrl.data import Categorical, Unbounded
 from caps_rl.models.planner import PLANNER_IN_KEYS, Planner
 from caps_rl.sim.env import DrivingEnv
 from caps_rl.sim.scene import SCENE_KEYS, fill_hindsight
+from caps_rl.stops import children_ignore_sigint
 from caps_rl.threads import one_math_thread
 
 DRAIN_EPISODE = -1  # meta.episode of the frames an idle worker produces (discarded)
@@ -537,11 +538,17 @@ class EpisodeCollector:
             else:
                 import multiprocessing
 
-                self._manager = multiprocessing.get_context("spawn").Manager()
+                with children_ignore_sigint():  # the trainer decides how a Ctrl-C stops
+                    self._manager = multiprocessing.get_context("spawn").Manager()
                 self._jobs, self._weights = self._manager.Queue(), self._manager.dict()
         return self._jobs, self._weights
 
     def _start(self, ray_jobs: list[Job] | None = None) -> None:
+        with children_ignore_sigint():  # workers leave Ctrl-C to the process that owns them
+            self._build_collector(ray_jobs)
+        self._iter = iter(self._collector)
+
+    def _build_collector(self, ray_jobs: list[Job] | None) -> None:
         from torchrl.collectors import Collector, MultiSyncCollector
 
         cfg = self.cfg
@@ -608,7 +615,6 @@ class EpisodeCollector:
                     frames_per_batch=cfg.frames_per_batch,
                     **opts,
                 )
-        self._iter = iter(self._collector)
 
     def publish(self, planner) -> int:
         """Make `planner`'s current weights the next version; returns the version number."""
@@ -757,6 +763,26 @@ class EpisodeCollector:
                 return out
 
 
+def in_episode_order(
+    results: Iterator[EpisodeResult], episode_ids: Sequence[int]
+) -> Iterator[EpisodeResult]:
+    """Re-yield `results` (one per id of `episode_ids`, in any order) in the order of `episode_ids`.
+
+    Each result is held only until every earlier id has been yielded, so a consumer can still work
+    while later episodes run, and what it builds (buffer slots) does not depend on worker timing.
+    """
+    order = list(episode_ids)
+    held: dict[int, EpisodeResult] = {}
+    nxt = 0
+    for result in results:
+        held[result.episode] = result
+        while nxt < len(order) and order[nxt] in held:
+            yield held.pop(order[nxt])
+            nxt += 1
+    if held:  # ids the caller did not list: after the listed ones, in id order
+        yield from (held[e] for e in sorted(held))
+
+
 def iter_episodes(
     specs: Sequence[Any],
     *,
@@ -802,6 +828,7 @@ __all__ = [
     "EpisodeAssembler",
     "EpisodeCollector",
     "EpisodeResult",
+    "in_episode_order",
     "Job",
     "MixedPolicy",
     "SAMPLE_KEYS",

@@ -21,6 +21,7 @@ import numpy as np
 
 from caps_rl.eval.metrics import DT, EpisodeLog, episode_metrics, error_row
 from caps_rl.eval.policies import Driver, make_driver, route_from
+from caps_rl.stops import children_ignore_sigint
 from caps_rl.threads import one_math_thread
 
 TRAFFIC_RADIUS = 50.0  # [m] vehicles this close count as the ego's surrounding traffic (efficiency)
@@ -360,12 +361,13 @@ def run_suite(
                 max_workers=min(workers, len(specs)), mp_context=ctx, initializer=one_math_thread
             )
             try:
-                futures = {
-                    pool.submit(
-                        evaluate_spec, spec, policy, driver_kwargs, video_dir, scenario_factory
-                    ): i
-                    for i, spec in enumerate(specs)
-                }
+                with children_ignore_sigint():  # the workers start on submit
+                    futures = {
+                        pool.submit(
+                            evaluate_spec, spec, policy, driver_kwargs, video_dir, scenario_factory
+                        ): i
+                        for i, spec in enumerate(specs)
+                    }
                 for fut in as_completed(futures):
                     i = futures[fut]
                     try:
@@ -375,8 +377,11 @@ def run_suite(
                             specs[i].family, specs[i].seed, name, f"worker died: {exc}"
                         )
                     bar.update(1)
-            except BaseException:  # Ctrl-C or a bug here: do not wait for the rest of the suite
+            except BaseException:  # a stop or a bug here: do not wait for the rest of the suite
+                workers_now = list((pool._processes or {}).values())  # no public handle on them
                 pool.shutdown(wait=False, cancel_futures=True)
+                for proc in workers_now:  # a running scenario would finish first otherwise
+                    proc.terminate()
                 raise
             pool.shutdown()
     finally:

@@ -22,6 +22,8 @@ from torch import Tensor, nn
 
 from caps_rl.models.encoder import _check_positive
 
+GEN_SEED_STRIDE = 1_000_003  # seed of the restart / init draws: cfg.seed * stride + steps
+
 
 @dataclass
 class VQConfig:
@@ -150,7 +152,6 @@ class VectorQuantizer(nn.Module):
         self.decoder = nn.Sequential(
             nn.Linear(dim, cfg.recon_hidden), nn.GELU(), nn.Linear(cfg.recon_hidden, dim)
         )
-        self._generator: torch.Generator | None = None
 
     # stats ------------------------------------------------------------------------------------
     @property
@@ -208,10 +209,12 @@ class VectorQuantizer(nn.Module):
 
     # state updates ----------------------------------------------------------------------------
     def _gen(self) -> torch.Generator:
-        if self._generator is None or self._generator.device != self.codebook.device:
-            self._generator = torch.Generator(device=self.codebook.device)
-            self._generator.manual_seed(self.cfg.seed + int(self.steps))
-        return self._generator
+        """A generator seeded from (config seed, step counter): a function of the module's state, so
+        a VQ loaded from a checkpoint draws exactly what the uninterrupted one would have drawn (a
+        generator kept across steps would restart its stream on load)."""
+        gen = torch.Generator(device=self.codebook.device)
+        gen.manual_seed(self.cfg.seed * GEN_SEED_STRIDE + int(self.steps))
+        return gen
 
     def _remember(self, z: Tensor) -> None:
         """Ring buffer of recent encoder outputs (k-means init and restarts)."""
@@ -271,11 +274,12 @@ class VectorQuantizer(nn.Module):
         data = self._recent(self.cfg.restart_window)
         n_dead = int(dead.sum())
         n = data.shape[0]
-        pick = torch.randperm(n, generator=self._gen(), device=data.device)[:n_dead]
+        gen = self._gen()
+        pick = torch.randperm(n, generator=gen, device=data.device)[:n_dead]
         if n_dead > n:  # more dead codes than fresh points: repeat some (the noise separates them)
-            extra = torch.randint(n, (n_dead - n,), generator=self._gen(), device=data.device)
+            extra = torch.randint(n, (n_dead - n,), generator=gen, device=data.device)
             pick = torch.cat([pick, extra])
-        noise = torch.randn(n_dead, self.dim, generator=self._gen(), device=data.device)
+        noise = torch.randn(n_dead, self.dim, generator=gen, device=data.device)
         new = data[pick] + self.cfg.restart_noise * data.std(0).clamp_min(1e-6) * noise
         self.codebook.data[dead] = new.to(self.codebook.dtype)
         self.ema_count[dead] = 1.0

@@ -33,6 +33,7 @@ Run directory::
 from __future__ import annotations
 
 import contextlib
+import errno
 import glob
 import json
 import os
@@ -40,6 +41,7 @@ import random
 import shutil
 import sys
 import time
+import zlib
 from collections.abc import Callable, Mapping
 from dataclasses import replace
 from typing import Any
@@ -49,12 +51,15 @@ import torch
 from tensordict import TensorDictBase
 
 from caps_rl.config import CHECKPOINT_MARKER, TrainConfig, as_dict, beta_at, check_resume, to_config
+from caps_rl.stops import StopGuard, StopRequested
 
 EPISODE_STRIDE = 1_000_000  # meta.episode of round r, episode i = r * EPISODE_STRIDE + i
 MIX_BLOCK = 100  # [episodes] train_mix is drawn in blocks of this size (keeps the ~8 % rare share)
 STATE_FILE = "state.pt"
 DATA_DIR = "data"  # run_dir/data/round_XXXX: the samples a round inserted (immutable memmap log)
-STATE_VERSION = 1
+STATE_VERSION = 2  # 2: no RNG state (phases are seeded, see seed_phase)
+PHASE_SEED_STRIDE = 1_000_003
+SPACE_MARGIN = 8 * 2**20  # [bytes] kept free beyond a write's own size (JSON, W&B, metadata)
 UNLABELLED = -1
 # config keys that must not change when a run is resumed (they shape the state that is loaded)
 FROZEN_KEYS = ("buffer", "sampler", "model", "seed")
@@ -94,18 +99,64 @@ def eval_specs(suite_name: str, limit: int | None = None) -> list:
     return inter[:limit]
 
 
-def _rng_state() -> dict:
-    return {
-        "torch": torch.get_rng_state(),
-        "numpy": np.random.get_state(),
-        "python": random.getstate(),
-    }
+def seed_phase(seed: int, round_idx: int, phase: str) -> int:
+    """Seed torch, numpy and ``random`` for one phase of one round; returns the seed used.
+
+    Every phase starts from a seed that is a function of (run seed, round, phase) alone, so what a
+    phase draws does not depend on what ran before it in this process: a resumed run (a new process
+    that skipped the completed rounds and built its models, logger and workers in another order)
+    draws exactly what the uninterrupted run drew, and no RNG state needs to be checkpointed.
+    """
+    s = (int(seed) * PHASE_SEED_STRIDE + int(round_idx)) * PHASE_SEED_STRIDE + zlib.crc32(
+        phase.encode()
+    )
+    s %= 2**63
+    torch.manual_seed(s)
+    np.random.seed(s % 2**32)
+    random.seed(s)
+    return s
 
 
-def _set_rng_state(state: Mapping) -> None:
-    torch.set_rng_state(state["torch"])
-    np.random.set_state(state["numpy"])
-    random.setstate(state["python"])
+class RunIOError(RuntimeError):
+    """A write of the run failed (a full disk, a read-only folder); the message is one line that
+    names the file, and the last complete checkpoint is intact."""
+
+
+def check_free_space(folder: str, nbytes: int, what: str) -> None:
+    """Raise ENOSPC before a write of ``nbytes`` into ``folder`` that the disk cannot hold.
+
+    Memory-mapped writes (the live buffer, the round data logs) do not fail with an error on a full
+    disk: the kernel kills the process with SIGBUS. Checking first turns that into an error.
+    """
+    free = shutil.disk_usage(folder).free
+    if free < nbytes + SPACE_MARGIN:
+        raise OSError(
+            errno.ENOSPC,
+            f"No space left on device: {what} needs {nbytes / 2**20:.1f} MiB "
+            f"(+ {SPACE_MARGIN / 2**20:.0f} MiB margin), {free / 2**20:.1f} MiB free",
+            folder,
+        )
+
+
+def is_write_failure(exc: BaseException) -> bool:
+    """An OSError, or torch.save's RuntimeError for a failed file write."""
+    return isinstance(exc, OSError) or (
+        isinstance(exc, RuntimeError) and "write" in str(exc) and "file" in str(exc)
+    )
+
+
+def plain(obj: Any) -> Any:
+    """``obj`` with numpy scalars and arrays turned into Python numbers and lists (recursively), so
+    a checkpoint holds only what ``torch.load(weights_only=True)`` accepts."""
+    if isinstance(obj, Mapping):
+        return {k: plain(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [plain(v) for v in obj]
+    if isinstance(obj, np.generic):
+        return obj.item()
+    if isinstance(obj, np.ndarray):
+        return obj.tolist()
+    return obj
 
 
 def _atomic_torch_save(obj: Any, path: str) -> None:
@@ -186,6 +237,7 @@ class ContinualTrainer:
         self.logger = None
         self._wandb_mode, self._wandb_path = "disabled", "disabled"
         self._episode_collector = None
+        self._guard = StopGuard()  # replaced by the active one while run() runs
         self._check_frozen()
         self._build()
 
@@ -348,8 +400,7 @@ class ContinualTrainer:
             "cluster_ids": stored_column(self.rb, "cluster_id")
             if n
             else torch.zeros(0, dtype=torch.int16),
-            "history": self.history,
-            "rng": _rng_state(),
+            "history": plain(self.history),
             "wandb_run_id": self.run_id,
         }
 
@@ -378,7 +429,6 @@ class ContinualTrainer:
         self.checkpoint_written = {int(k): int(v) for k, v in st["checkpoint_written"].items()}
         self.history = list(st["history"])
         self._restore_buffer(st)
-        _set_rng_state(st["rng"])
         self.run_id = st.get("wandb_run_id")
         self.resumed_at = self.round
 
@@ -392,14 +442,22 @@ class ContinualTrainer:
         tmp = os.path.join(root, f".tmp_round_{r:04d}_{os.getpid()}")
         shutil.rmtree(tmp, ignore_errors=True)
         os.makedirs(tmp)
-        slots = (
-            torch.cat(self._round_slots) if self._round_slots else torch.zeros(0, dtype=torch.long)
-        )
-        if len(slots):
-            self.rb.storage.get(slots).memmap(os.path.join(tmp, "samples"))
-        _atomic_torch_save(slots, os.path.join(tmp, "slots.pt"))
-        _fsync_dir(tmp)
-        os.rename(tmp, final)
+        try:
+            slots = (
+                torch.cat(self._round_slots)
+                if self._round_slots
+                else torch.zeros(0, dtype=torch.long)
+            )
+            if len(slots):
+                samples = self.rb.storage.get(slots)
+                check_free_space(tmp, samples.bytes(), f"the samples of round {r}")
+                samples.memmap(os.path.join(tmp, "samples"))
+            _atomic_torch_save(slots, os.path.join(tmp, "slots.pt"))
+            _fsync_dir(tmp)
+            os.rename(tmp, final)
+        except BaseException:
+            shutil.rmtree(tmp, ignore_errors=True)  # give the space back; nothing was committed
+            raise
 
     def save_checkpoint(self) -> str:
         """Commit the state after round ``self.round - 1``; return the checkpoint directory.
@@ -419,15 +477,19 @@ class ContinualTrainer:
         tmp = os.path.join(root, f".tmp_round_{r:04d}_{os.getpid()}")
         shutil.rmtree(tmp, ignore_errors=True)
         os.makedirs(tmp)
-        if len(self.rb):
-            self.rb.writer.dumps(os.path.join(tmp, "writer"))
-            self.rb.sampler.dumps(os.path.join(tmp, "sampler"))
-        _atomic_torch_save(self._state(), os.path.join(tmp, STATE_FILE))
-        with open(os.path.join(tmp, CHECKPOINT_MARKER), "w") as f:
-            f.write(f"round {r}\n")
-            f.flush()
-            os.fsync(f.fileno())
-        _fsync_dir(tmp)
+        try:
+            if len(self.rb):
+                self.rb.writer.dumps(os.path.join(tmp, "writer"))
+                self.rb.sampler.dumps(os.path.join(tmp, "sampler"))
+            _atomic_torch_save(self._state(), os.path.join(tmp, STATE_FILE))
+            with open(os.path.join(tmp, CHECKPOINT_MARKER), "w") as f:
+                f.write(f"round {r}\n")
+                f.flush()
+                os.fsync(f.fileno())
+            _fsync_dir(tmp)
+        except BaseException:
+            shutil.rmtree(tmp, ignore_errors=True)  # give the space back; nothing was committed
+            raise
         if os.path.exists(final):  # the final eval re-commits the last round
             shutil.rmtree(final)
         os.rename(tmp, final)  # the commit point
@@ -485,6 +547,11 @@ class ContinualTrainer:
         if bool(ok.any()):
             ids[ok] = self.label(samples[ok])
         samples.set("cluster_id", ids)
+        check_free_space(
+            os.path.join(self.run_dir, "buffer") if len(self.rb) else self.run_dir,
+            samples.bytes(),
+            "the live replay buffer",
+        )
         res = add_samples(self.rb, samples)
         if res.added:
             self._round_slots.append(res.index.reshape(-1).long().cpu())
@@ -494,8 +561,10 @@ class ContinualTrainer:
 
     # ------------------------------------------------------------------ phases
     def _phase(self, r: int, name: str) -> None:
+        """Announce a phase of round r and seed it (``seed_phase``)."""
         self.print(f"[round {r}] {name}")
         sys.stdout.flush()
+        seed_phase(self.cfg.seed, r, name)
 
     def _collector(self):
         """The persistent collection workers (started on first use, kept between rounds)."""
@@ -524,7 +593,10 @@ class ContinualTrainer:
             self._episode_collector = None
 
     def collect(self, r: int) -> dict:
-        from caps_rl.data.collect import CollectStats
+        """Collect round r's episodes; they enter the buffer in episode-id order (not in the order
+        the workers finish them), so the same samples land in the same slots for any number of
+        workers and any timing."""
+        from caps_rl.data.collect import CollectStats, in_episode_order
 
         cfg = self.cfg
         beta = beta_at(cfg.collect.beta, r)
@@ -536,9 +608,10 @@ class ContinualTrainer:
         was_training = self.planner.training
         self.planner.eval()
         try:
-            for result in self._collector().collect(
+            results = self._collector().collect(
                 specs, episode_ids=ids, beta=beta, planner=planner, stats=stats
-            ):
+            )
+            for result in in_episode_order(results, ids):
                 if result.samples is not None:
                     a, f = self.insert(result.samples)
                     added += a
@@ -809,16 +882,26 @@ class ContinualTrainer:
         self.history.append(rec)
         self.round = r + 1
         self._phase(r, "checkpoint")
-        folder = self._save_models(r)
         rec["checkpoint_s"] = 0.0
-        self.save_checkpoint()
+        with self._guard.critical():  # a stop waits for the commit
+            folder = self._save_models(r)
+            self.save_checkpoint()
         self.logger.log_checkpoint(folder, r)
         lap("checkpoint")
         self.history[-1] = rec
         return rec
 
     def run(self) -> dict:
-        """All remaining rounds, the final evaluation, the summary (printed, returned, summary.json)."""
+        """All remaining rounds, the final evaluation, the summary (printed, returned, summary.json).
+
+        SIGTERM or Ctrl-C stops the run at the next safe point (never inside the checkpoint
+        write): workers, Ray and the W&B run are closed and `StopRequested` is raised; the last
+        complete round's checkpoint is what the same command resumes from.
+        """
+        with StopGuard() as self._guard:
+            return self._run()
+
+    def _run(self) -> dict:
         from caps_rl.logging import make_logger
 
         cfg = self.cfg
@@ -853,9 +936,15 @@ class ContinualTrainer:
             self.run_id = self.logger.run_id
             self._wandb_mode, self._wandb_path = self.logger.mode, self.logger.run_path
         exit_code = 1
+        stop: StopRequested | None = None
         try:
             for r in range(self.round, cfg.rounds):
-                rec = self.run_round(r)
+                try:
+                    rec = self.run_round(r)
+                except Exception as exc:
+                    if not is_write_failure(exc):
+                        raise
+                    raise RunIOError(self._write_failure_line(r, exc)) from exc
                 self.print(self._round_line(rec))
             if cfg.eval.final and not os.path.isfile(final_path):
                 r = cfg.rounds - 1
@@ -877,11 +966,37 @@ class ContinualTrainer:
                 }
             )
             exit_code = 0
+        except StopRequested as exc:
+            stop, exit_code = exc, exc.exit_code
+            self._guard.hold()  # a second signal must not cut the clean-up short
+            self.print(f"{exc}: stopping (closing workers and the W&B run)")
         finally:
             self.close()
             self.logger.finish(exit_code=exit_code)
+        if stop is not None:
+            self.print(self._stopped_line(stop))
+            raise stop
         self.print(self.format_summary(summary))
         return summary
+
+    def _write_failure_line(self, r: int, exc: BaseException) -> str:
+        from caps_rl.config import latest_checkpoint
+
+        what = exc.strerror if isinstance(exc, OSError) and exc.strerror else str(exc)
+        where = getattr(exc, "filename", None) or self.run_dir
+        ck = latest_checkpoint(self.run_dir)
+        kept = f"the last complete checkpoint {ck} is intact" if ck else "no round was completed"
+        return (
+            f"round {r} could not be written to {where}: {what}; {kept}; "
+            "free space and rerun the same command to resume"
+        ).replace("\n", " ")
+
+    def _stopped_line(self, stop: StopRequested) -> str:
+        from caps_rl.config import latest_checkpoint
+
+        ck = latest_checkpoint(self.run_dir)
+        where = f"the last complete checkpoint is {ck}" if ck else "no round was completed"
+        return f"{stop} in round {self.round}: {where}; rerun the same command to resume"
 
     # ------------------------------------------------------------------ reporting
     @staticmethod
@@ -912,7 +1027,7 @@ class ContinualTrainer:
             "clusters_used": int(torch.unique(ids[ids >= 0]).numel()) if len(ids) else 0,
             "num_clusters": self.cfg.sampler.num_clusters,
             "sampler": self.cfg.sampler.name,
-            "history": self.history,
+            "history": plain(self.history),
             "final_eval": self.final_eval,
             "wandb_mode": self._wandb_mode,
             "wandb_run_id": self.run_id,
