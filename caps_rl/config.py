@@ -31,7 +31,7 @@ SAMPLERS = ("caps", "caps_no_agents", "caps_no_agents_map", "uniform", "endpoint
 WEIGHTINGS = ("inverse", "effective_number")
 UNLABELLED_MODES = ("cluster", "max")
 LOGGER_MODES = ("offline", "online", "disabled")
-EVAL_SUITES = ("quick", "bench220")
+EVAL_SUITES = ("quick", "val", "bench220")
 # W&B's own spellings of WANDB_MODE -> ours
 _WANDB_MODE_ALIASES = {
     "offline": "offline",

@@ -517,10 +517,17 @@ class EpisodeCollector:
         self.close()
 
     def close(self) -> None:
+        """Stop the workers, the job-queue manager and this process's Ray connection (a local Ray
+        instance started for the collection ends with it; a cluster's nodes keep running)."""
         self._stop_collector()
         if self._manager is not None:
             self._manager.shutdown()
             self._manager = None
+        if self.cfg.backend == "ray":
+            import ray
+
+            if ray.is_initialized():
+                ray.shutdown()
 
     def _stop_collector(self) -> None:
         if self._collector is not None:

@@ -21,7 +21,7 @@ class EvalConfig:
 
     policy: str = "expert"  # expert | idm | constant_velocity | checkpoint
     checkpoint: str | None = None  # path, for policy=checkpoint
-    suite: str = "quick"  # bench220 | quick | train_mix
+    suite: str = "quick"  # bench220 | quick | val | train_mix
     families: list[str] | None = None  # keep only these families (default: all in the suite)
     limit: int | None = None  # first n scenarios (after the family filter), for quick runs
     seed: int | None = None  # train_mix only: the seed of the drawn mix (default 0)

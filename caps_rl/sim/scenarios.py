@@ -55,7 +55,7 @@ COMMON_FAMILIES = ("cruise", "dense")
 MEDIUM_FAMILIES = ("merge", "exit", "roundabout", "intersection")
 RARE_FAMILIES = ("stalled_vehicle", "accident", "hard_brake", "cut_in", "aggressive_merge")
 FAMILIES = COMMON_FAMILIES + MEDIUM_FAMILIES + RARE_FAMILIES  # family id = FAMILIES.index(name)
-SUITES = ("bench220", "quick", "train_mix")
+SUITES = ("bench220", "quick", "val", "train_mix")
 
 DT = 0.1  # [s] control = simulation step (simulation_frequency = policy_frequency = 10 Hz)
 ACCEL_RANGE = (-8.0, 4.0)  # [m/s2] ContinuousAction acceleration range (wider braking)
@@ -70,6 +70,8 @@ DESPAWN_RADIUS_M = 350.0  # [m] ... or this far away in any direction
 BENCH_SEED0 = 1_000_000  # bench220 / quick seeds: >= this; train_mix seeds: below it
 BENCH_SEEDS_PER_FAMILY = 20
 QUICK_SEED_OFFSETS = (0, 5, 10, 15)  # quick = these 4 bench220 seeds of every family
+VAL_SEED0 = 2_000_000  # val seeds: >= this, above bench220's and below nothing training draws
+VAL_SEEDS_PER_FAMILY = 10
 TRAIN_SEED_MAX = BENCH_SEED0
 # Natural training mix (episode shares): 92 % common + medium, 8 % rare.
 TRAIN_MIX_WEIGHTS = {
@@ -403,6 +405,13 @@ def quick() -> list[ScenarioSpec]:
     return [ScenarioSpec(f, BENCH_SEED0 + i) for f in FAMILIES for i in QUICK_SEED_OFFSETS]
 
 
+def val() -> list[ScenarioSpec]:
+    """The validation suite: 11 families x 10 seeds (>= VAL_SEED0), disjoint from bench220, quick
+    and train_mix. Every choice (hyper-parameters, budgets, learning curves) is made on it; bench220
+    is for the final tables only (quick is a subset of bench220: never a basis for a decision)."""
+    return [ScenarioSpec(f, VAL_SEED0 + i) for f in FAMILIES for i in range(VAL_SEEDS_PER_FAMILY)]
+
+
 def train_mix(n_episodes: int, seed: int = 0) -> list[ScenarioSpec]:
     """The natural, imbalanced training distribution (TRAIN_MIX_WEIGHTS: ~8 % rare episodes).
 
@@ -428,7 +437,7 @@ def train_mix(n_episodes: int, seed: int = 0) -> list[ScenarioSpec]:
 
 
 def suite(name: str, n_episodes: int | None = None, seed: int = 0) -> list[ScenarioSpec]:
-    """A named list of scenarios: "bench220", "quick", or "train_mix" (needs n_episodes)."""
+    """A named list of scenarios: "bench220", "quick", "val", or "train_mix" (needs n_episodes)."""
     if name not in SUITES:
         raise ValueError(f"unknown suite {name!r}; valid: {list(SUITES)}")
     if name == "train_mix":
@@ -437,7 +446,7 @@ def suite(name: str, n_episodes: int | None = None, seed: int = 0) -> list[Scena
         return train_mix(n_episodes, seed)
     if n_episodes is not None:
         raise ValueError(f"suite {name!r} is fixed; n_episodes only applies to 'train_mix'")
-    return bench220() if name == "bench220" else quick()
+    return {"bench220": bench220, "quick": quick, "val": val}[name]()
 
 
 # ----------------------------------------------------------------------------- env glue

@@ -145,6 +145,33 @@ def is_write_failure(exc: BaseException) -> bool:
     )
 
 
+def is_leftover(name: str) -> bool:
+    """A temp file or folder of an interrupted atomic write (``.tmp_*``, ``*.tmp-<pid>``)."""
+    return name.startswith(".tmp") or ".tmp-" in name
+
+
+def remove_leftovers(run_dir: str) -> list[str]:
+    """Remove the half-written pieces a killed run left in its run dir; returns their paths.
+
+    Every write of the trainer goes through a temp name renamed into place, so whatever still has a
+    temp name was never committed. W&B's own folder is W&B's business and is not touched.
+    """
+    removed = []
+    for root, dirs, files in os.walk(run_dir):
+        if os.path.abspath(root) == os.path.join(os.path.abspath(run_dir), "wandb"):
+            dirs[:] = []
+            continue
+        for name in [d for d in dirs if is_leftover(d)]:
+            shutil.rmtree(os.path.join(root, name), ignore_errors=True)
+            removed.append(os.path.join(root, name))
+            dirs.remove(name)
+        for name in files:
+            if is_leftover(name):
+                os.remove(os.path.join(root, name))
+                removed.append(os.path.join(root, name))
+    return removed
+
+
 def plain(obj: Any) -> Any:
     """``obj`` with numpy scalars and arrays turned into Python numbers and lists (recursively), so
     a checkpoint holds only what ``torch.load(weights_only=True)`` accepts."""
@@ -321,12 +348,7 @@ class ContinualTrainer:
 
         cfg = self.cfg
         os.makedirs(self.run_dir, exist_ok=True)
-        for sub in ("checkpoints", DATA_DIR):  # half-written pieces of a crashed run
-            root = os.path.join(self.run_dir, sub)
-            if os.path.isdir(root):
-                for d in os.listdir(root):
-                    if d.startswith(".tmp"):
-                        shutil.rmtree(os.path.join(root, d), ignore_errors=True)
+        remove_leftovers(self.run_dir)
         live = os.path.join(self.run_dir, "buffer")
         if os.path.exists(live):  # the live storage of a crashed (or finished) process
             shutil.rmtree(live)

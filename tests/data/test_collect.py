@@ -202,3 +202,32 @@ def test_ray_backend_collects_on_a_local_ray_instance():
     assert stats.episodes == 2 and stats.dropped == 0
     for i, ep in enumerate(episodes):
         check_episode(ep, i)
+
+
+def test_a_worker_killed_with_sigkill_is_replaced_and_its_episode_dropped():
+    """kill -9 of a collection worker from outside, mid-round: the collection ends with every job
+    accounted for once, the dead worker's episode dropped and counted, the collector restarted,
+    and every other episode complete."""
+    import os
+    import signal
+
+    specs = [ScenarioSpec("cruise", s) for s in range(6)]
+    cfg = CollectConfig(workers=2, progress=False, max_episode_s=SHORT_S)
+    stats = CollectStats()
+    results = {}
+    killed = None
+    with EpisodeCollector(cfg) as collector:
+        for result in collector.collect(specs, stats=stats):
+            assert result.episode not in results
+            results[result.episode] = result
+            if killed is None:
+                victim = collector._collector.procs[0]  # a live TorchRL worker process
+                killed = victim.pid
+                os.kill(killed, signal.SIGKILL)
+    assert sorted(results) == list(range(6))
+    assert stats.restarts >= 1 and stats.dropped >= 1
+    dropped = [e for e, r in results.items() if r.samples is None]
+    assert len(dropped) == stats.dropped
+    for e, r in results.items():
+        if r.samples is not None:
+            check_episode(r.samples, e)

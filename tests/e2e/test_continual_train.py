@@ -11,62 +11,17 @@ import os
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import pytest
 import torch
+from runs import SCRIPT, TINY, read_until, run_script, start_script
 from tensordict import TensorDict
 
 from caps_rl.train.trainer import EPISODE_STRIDE, ContinualTrainer, round_specs
 
-ROOT = Path(__file__).resolve().parents[2]
-SCRIPT = ROOT / "scripts" / "continual_train.py"
 WANDB = str(Path(sys.executable).with_name("wandb"))
-TINY = [
-    "progress=false",
-    "collect.episodes_per_round=2",
-    "collect.max_episode_s=6",
-    "buffer.capacity=2000",
-    "sampler.num_clusters=8",
-    "model.encoder.d_model=16",
-    "model.encoder.n_heads=2",
-    "model.encoder.n_layers=1",
-    "model.encoder.subgraph_layers=1",
-    "model.encoder.dim_feedforward=32",
-    "model.decoder.hidden=16",
-    "model.decoder.target_hidden=16",
-    "model.decoder.n_top_targets=4",
-    "model.vq.restart_buffer=512",
-    "model.vq.n_codes=8",
-    "stage1.steps=2",
-    "stage1.batch_size=8",
-    "stage2.steps=2",
-    "stage2.batch_size=8",
-    "logger.cluster_examples=1",
-    "logger.table_clusters=4",
-]
 pytestmark = pytest.mark.slow
-
-
-def _env() -> dict:
-    env = dict(os.environ, PYTHONUNBUFFERED="1", WANDB_SILENT="true")
-    env.pop("WANDB_MODE", None)  # the default must be offline without it
-    # a wandb service started by this pytest process (tests/test_logging.py) would be shared with the
-    # children through WANDB_SERVICE; a SIGKILLed child then leaves its run "in use" in that service
-    env.pop("WANDB_SERVICE", None)
-    return env
-
-
-def run_script(run_dir, *args, timeout=600) -> subprocess.CompletedProcess:
-    return subprocess.run(
-        [sys.executable, str(SCRIPT), f"run_dir={run_dir}", *TINY, *args],
-        capture_output=True,
-        text=True,
-        timeout=timeout,
-        env=_env(),
-        cwd=run_dir.parent,
-    )
 
 
 def read_run(path) -> dict:
@@ -192,26 +147,10 @@ def test_sigkill_mid_round_then_resume(tmp_path):
         "collect.workers=1",
         "eval.every=0",
     ]
-    proc = subprocess.Popen(
-        args,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.STDOUT,
-        text=True,
-        env=_env(),
-        cwd=tmp_path,
-        start_new_session=True,
-    )
-    seen = []
+    proc = start_script(args[1:], tmp_path)
     try:
-        deadline = time.monotonic() + 600
-        for line in proc.stdout:
-            seen.append(line)
-            if line.startswith("[round 1] stage2"):
-                os.killpg(
-                    proc.pid, signal.SIGKILL
-                )  # the trainer, its collector workers, wandb-core
-                break
-            assert time.monotonic() < deadline, "".join(seen[-30:])
+        seen = read_until(proc, "[round 1] stage2")
+        os.killpg(proc.pid, signal.SIGKILL)  # the trainer, its collector workers, wandb-core
         proc.wait(timeout=60)
     finally:
         if proc.poll() is None:
@@ -237,11 +176,10 @@ def test_sigkill_mid_round_then_resume(tmp_path):
     )  # no duplicates
     final = set(pairs)
     assert round0 <= final  # nothing of the completed round lost
-    # round 1 redone once: the same episode ids as the killed try, each a contiguous 0..T-1 run of steps
-    # (a learner-driven episode may end a step earlier or later than in the killed try: closed-loop
-    # rollouts of a learned planner are not bit-reproducible across processes)
+    # round 1 redone once, exactly as the killed try collected it (tests/e2e/test_exact_resume.py
+    # compares whole runs), each episode a contiguous 0..T-1 run of steps
     redo = {p for p in final if p[0] >= EPISODE_STRIDE}
-    assert {e for e, _ in redo} == {e for e, _ in killed_round1}
+    assert redo == killed_round1
     for ep in {e for e, _ in final}:
         steps = sorted(k for e, k in final if e == ep)
         assert steps == list(range(len(steps))), ep

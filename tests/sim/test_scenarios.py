@@ -91,6 +91,17 @@ def test_bench220_is_balanced_and_disjoint_from_training():
     assert max(s.seed for s in train) < BENCH_SEED0
 
 
+def test_val_is_balanced_and_disjoint_from_bench220_quick_and_training():
+    v = suite("val")
+    assert len(v) == 110 and len(set(v)) == 110 and v == suite("val")
+    assert set(collections.Counter(s.family for s in v).values()) == {10}
+    seeds = {s.seed for s in v}
+    assert not seeds & {s.seed for s in suite("bench220")}
+    assert not seeds & {s.seed for s in suite("quick")}
+    for mix_seed in range(3):
+        assert not seeds & {s.seed for s in suite("train_mix", n_episodes=2000, seed=mix_seed)}
+
+
 def test_quick_is_a_fixed_44_subset_of_bench220():
     q = suite("quick")
     assert len(q) == 44 and q == suite("quick")

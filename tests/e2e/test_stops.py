@@ -1,0 +1,219 @@
+"""Stops and crashes lose nothing: SIGTERM / Ctrl-C in every phase, SIGKILL inside the checkpoint
+write, a full disk. Each stopped run is then resumed by the same command and must end equal, field
+by field, to the uninterrupted run (a TINY two-round run with two collection and two eval workers).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import pytest
+import torch
+from runs import (
+    SCRIPT,
+    TINY,
+    differences,
+    fingerprint,
+    read_until,
+    run_script,
+    script_env,
+    start_script,
+)
+
+from caps_rl.train.trainer import STATE_FILE, is_leftover
+
+DRIVER = Path(__file__).with_name("stop_driver.py")
+RUN = ["rounds=2", "collect.workers=2", "eval.limit=2", "eval.workers=2", "logger.mode=disabled"]
+GROUP_EXIT_S = 30.0  # [s] for every process of the run (workers, managers) to be gone
+
+pytestmark = pytest.mark.slow
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory) -> dict:
+    run_dir = tmp_path_factory.mktemp("reference") / "run"
+    res = run_script(run_dir, *RUN)
+    assert res.returncode == 0, res.stderr[-3000:]
+    return fingerprint(run_dir)
+
+
+def _group_gone(pgid: int) -> bool:
+    deadline = time.monotonic() + GROUP_EXIT_S
+    while time.monotonic() < deadline:
+        try:
+            os.killpg(pgid, 0)
+        except ProcessLookupError:
+            return True
+        time.sleep(0.2)
+    return False
+
+
+def _leftovers(run_dir: Path) -> list[str]:
+    """Temp names of interrupted writes anywhere in the run dir (W&B's folder aside)."""
+    return [
+        str(p)
+        for p in run_dir.rglob("*")
+        if is_leftover(p.name) and "wandb" not in p.relative_to(run_dir).parts
+    ]
+
+
+def _complete(run_dir: Path, r: int) -> bool:
+    folder = run_dir / "checkpoints" / f"round_{r:04d}"
+    if not (folder / "COMPLETE").is_file():
+        return False
+    torch.load(folder / STATE_FILE, weights_only=True)  # and it loads
+    return True
+
+
+def _drive(run_dir: Path, phase: str, sig: str) -> subprocess.CompletedProcess:
+    run_dir.parent.mkdir(parents=True, exist_ok=True)
+    proc = start_script(
+        [str(DRIVER), phase, sig, f"run_dir={run_dir}", *TINY, *RUN],
+        run_dir.parent,
+        merge_stderr=False,
+    )
+    try:
+        out, err = proc.communicate(timeout=600)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+    assert _group_gone(proc.pid), "processes of the stopped run are still running"
+    return subprocess.CompletedProcess(proc.args, proc.returncode, out, err)
+
+
+@pytest.mark.parametrize("phase", ["collect", "stage1", "stage2", "eval", "checkpoint"])
+def test_sigterm_stops_at_a_safe_point_and_the_same_command_resumes(reference, tmp_path, phase):
+    """SIGTERM in each phase of round 1: exit 143 after closing every worker, one line saying where
+    the run stands, no traceback; round 0's checkpoint kept (round 1's too when the signal came
+    inside its write: the write finishes first); the same command then ends equal to the
+    uninterrupted run."""
+    run_dir = tmp_path / "run"
+    res = _drive(run_dir, phase, "TERM")
+    assert f"stop_driver: SIGTERM in {phase}" in res.stdout, res.stdout[-2000:] + res.stderr[-2000:]
+    assert res.returncode == 128 + signal.SIGTERM, res.stdout[-2000:] + res.stderr[-3000:]
+    assert "Traceback" not in res.stderr, res.stderr[-3000:]
+    assert "stopped by SIGTERM in round 1" in res.stdout
+    assert "rerun the same command to resume" in res.stdout
+    assert _complete(run_dir, 0)
+    assert _complete(run_dir, 1) == (phase == "checkpoint")
+    assert not _leftovers(run_dir)
+
+    again = run_script(run_dir, *RUN)
+    assert again.returncode == 0, again.stderr[-3000:]
+    diff = differences(reference, fingerprint(run_dir))
+    assert not diff, diff[:20]
+
+
+def test_ctrl_c_to_the_process_group_stops_cleanly(reference, tmp_path):
+    """Ctrl-C in a terminal reaches every process of the foreground group: the workers ignore it,
+    the trainer stops (exit 130) and closes them; the rerun ends equal to the uninterrupted run."""
+    run_dir = tmp_path / "run"
+    proc = start_script(
+        [str(SCRIPT), f"run_dir={run_dir}", *TINY, *RUN], tmp_path, merge_stderr=False
+    )
+    try:
+        seen = read_until(proc, "[round 1] collect")
+        time.sleep(2.0)  # the workers are mid-episode
+        os.killpg(proc.pid, signal.SIGINT)
+        out = "".join(seen) + proc.stdout.read()
+        err = proc.stderr.read()
+        proc.wait(timeout=120)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+    assert _group_gone(proc.pid)
+    assert proc.returncode == 128 + signal.SIGINT, out[-2000:] + err[-3000:]
+    assert "Traceback" not in err, err[-3000:]
+    assert "stopped by SIGINT in round 1" in out
+    assert _complete(run_dir, 0) and not _complete(run_dir, 1)
+
+    again = run_script(run_dir, *RUN)
+    assert again.returncode == 0, again.stderr[-3000:]
+    diff = differences(reference, fingerprint(run_dir))
+    assert not diff, diff[:20]
+
+
+def test_sigkill_inside_the_checkpoint_write_resumes_from_the_previous_one(reference, tmp_path):
+    """kill -9 while round 1's checkpoint is half written (its data log and TorchRL dumps on disk,
+    state.pt half written in the temp folder): the rerun resumes from round 0's checkpoint, removes
+    the leftovers, and ends equal to the uninterrupted run."""
+    run_dir = tmp_path / "run"
+    res = _drive(run_dir, "checkpoint_write", "KILL")
+    assert res.returncode == -signal.SIGKILL, res.stdout[-2000:] + res.stderr[-3000:]
+    assert _complete(run_dir, 0) and not (run_dir / "checkpoints" / "round_0001").exists()
+    partial = _leftovers(run_dir)
+    assert partial, "the kill should have left a half-written checkpoint"
+
+    again = run_script(run_dir, *RUN)
+    assert again.returncode == 0, again.stderr[-3000:]
+    assert "resuming" in again.stdout and "after round 0" in again.stdout
+    assert not _leftovers(run_dir)
+    diff = differences(reference, fingerprint(run_dir))
+    assert not diff, diff[:20]
+
+
+FULL_DISK = """
+set -e
+mount -t tmpfs -o size=512m tmpfs "$RUN_PARENT"
+python "$SCRIPT" run_dir="$RUN_PARENT/run" $ARGS rounds=1 > "$OUT/round0.log" 2>&1
+used_kib=$(du -sk "$RUN_PARENT" | cut -f1)
+# room for round 0's files and the 8 MiB margin, not for round 1's samples as well
+mount -o remount,size=$((used_kib + 8 * 1024 + 64))k "$RUN_PARENT"
+set +e
+python "$SCRIPT" run_dir="$RUN_PARENT/run" $ARGS rounds=2 > "$OUT/full.log" 2> "$OUT/full.err"
+echo $? > "$OUT/full.rc"
+set -e
+ls -a "$RUN_PARENT/run/checkpoints" > "$OUT/after_full.txt"
+ls -a "$RUN_PARENT/run/data" > "$OUT/after_full_data.txt"
+mount -o remount,size=512m "$RUN_PARENT"
+python "$SCRIPT" run_dir="$RUN_PARENT/run" $ARGS rounds=2 > "$OUT/resumed.log" 2>&1
+cp -a "$RUN_PARENT/run" "$OUT/run"
+"""
+
+
+def test_a_full_disk_gives_one_line_keeps_the_checkpoint_and_resumes(reference, tmp_path):
+    """The run dir on a real tmpfs (a private mount namespace: `unshare -rm`) sized so that round 1
+    does not fit: exit 1 with one line naming the folder and the free space, round 0's checkpoint
+    intact, no temp folders; once there is space again the same command resumes and ends equal to
+    the uninterrupted run."""
+    assert shutil.which("unshare"), "util-linux's unshare is needed for the tmpfs"
+    out = tmp_path / "out"
+    out.mkdir()
+    parent = tmp_path / "mnt"
+    parent.mkdir()
+    env = dict(
+        script_env(),
+        RUN_PARENT=str(parent),
+        SCRIPT=str(SCRIPT),
+        OUT=str(out),
+        ARGS=" ".join([*TINY, *RUN]),
+        PATH=f"{Path(sys.executable).parent}:{os.environ['PATH']}",
+    )
+    res = subprocess.run(
+        ["unshare", "-rm", "sh", "-c", textwrap.dedent(FULL_DISK)],
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=900,
+    )
+    logs = {f.name: f.read_text() for f in out.glob("*.*") if f.is_file()}
+    assert res.returncode == 0, res.stderr[-2000:] + json.dumps(logs)[-4000:]
+    assert (out / "full.rc").read_text().strip() == "1", logs
+    err = (out / "full.err").read_text().strip().splitlines()
+    assert "Traceback" not in "\n".join(err), err[-30:]
+    assert err[-1].startswith("continual_train.py: error: round 1 could not be written"), err[-5:]
+    assert "No space left on device" in err[-1] and "round_0000 is intact" in err[-1], err[-1]
+    listing = (out / "after_full.txt").read_text()
+    assert "round_0000" in listing and "round_0001" not in listing and ".tmp" not in listing
+    assert ".tmp" not in (out / "after_full_data.txt").read_text()
+    assert "resuming" in (out / "resumed.log").read_text()
+    diff = differences(reference, fingerprint(out / "run"))
+    assert not diff, diff[:20]
