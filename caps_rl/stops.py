@@ -18,6 +18,7 @@ import threading
 from collections.abc import Iterator
 
 STOP_SIGNALS = (signal.SIGTERM, signal.SIGINT)
+PR_SET_PDEATHSIG = 1  # linux/prctl.h
 
 
 class StopRequested(BaseException):
@@ -92,4 +93,36 @@ def children_ignore_sigint() -> Iterator[None]:
         signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})
 
 
-__all__ = ["STOP_SIGNALS", "StopGuard", "StopRequested", "children_ignore_sigint"]
+def die_with_parent() -> None:
+    """In a worker process: be killed when the process that started it dies (Linux's
+    PR_SET_PDEATHSIG), so a trainer killed with SIGKILL leaves no orphaned workers or managers.
+    Elsewhere a no-op: the workers then notice the broken pipe to their parent instead."""
+    import ctypes
+    import multiprocessing
+    import sys
+
+    if not sys.platform.startswith("linux") or multiprocessing.parent_process() is None:
+        return  # not a worker this process started (the trainer itself, with workers=0; Ray's)
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        libc.prctl(PR_SET_PDEATHSIG, signal.SIGKILL, 0, 0, 0)
+    except (OSError, AttributeError):
+        return
+
+
+def worker_init() -> None:
+    """What every worker process of a run does first: one math thread, die with the parent."""
+    from caps_rl.threads import one_math_thread
+
+    die_with_parent()
+    one_math_thread()
+
+
+__all__ = [
+    "STOP_SIGNALS",
+    "StopGuard",
+    "StopRequested",
+    "children_ignore_sigint",
+    "die_with_parent",
+    "worker_init",
+]

@@ -10,6 +10,7 @@
 defaults:
   - continual_train_schema
   - _self_
+  - preset: null        # configs/preset/*.yaml: a named budget (bench, smoke) over these defaults
   - override hydra/job_logging: none
   - override hydra/hydra_logging: none
 

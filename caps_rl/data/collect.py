@@ -16,8 +16,9 @@ a queue: each worker's env (`CollectEnv`) takes the next job at every reset, and
 survive between rounds (process start-up costs seconds of imports). Planner weights travel the same
 way: `collect(..., planner=...)` publishes a new version in a shared dict, and a worker's policy
 loads it the first time a frame of that version reaches it. `backend="ray"` runs the same envs and
-policy through TorchRL's `RayCollector` on a local Ray instance (or `ray_address`); it is built per
-`collect` call with the jobs dealt round-robin up front.
+policy through TorchRL's `RayCollector` on a local Ray instance (or `ray_address`), fed the same way:
+the job queue is a Ray queue and the weights live in a Ray actor (`RayWeights`), so the remote
+collectors, like the worker processes, are started once and kept across rounds.
 
 Episode assembly. The collector yields fixed-size batches in which frames of several episodes and
 workers interleave. `EpisodeAssembler` groups frames by episode id (unique by construction: the
@@ -63,8 +64,7 @@ from torchrl.data import Categorical, Unbounded
 from caps_rl.models.planner import PLANNER_IN_KEYS, Planner
 from caps_rl.sim.env import DrivingEnv
 from caps_rl.sim.scene import SCENE_KEYS, fill_hindsight
-from caps_rl.stops import children_ignore_sigint
-from caps_rl.threads import one_math_thread
+from caps_rl.stops import children_ignore_sigint, die_with_parent, worker_init
 
 DRAIN_EPISODE = -1  # meta.episode of the frames an idle worker produces (discarded)
 DRAIN_SLEEP_S = 0.05  # [s] an idle worker sleeps this long per frame instead of spinning
@@ -152,8 +152,62 @@ class MixedPolicy(TensorDictModuleBase):
 
 def make_policy(planner_cfg: Any | None = None, weights: Any | None = None) -> MixedPolicy:
     """Policy factory of a worker (picklable through `functools.partial`)."""
-    one_math_thread()
+    worker_init()
     return MixedPolicy(planner_cfg, weights)
+
+
+class RayWeights:
+    """The planner weights by version, held by a Ray actor: the dict the policies of remote
+    collectors read (`weights[version]`) and `EpisodeCollector.publish` writes, on any node."""
+
+    def __init__(self, store) -> None:
+        self.store = store  # the actor handle (picklable)
+
+    @classmethod
+    def create(cls) -> RayWeights:
+        import ray
+
+        @ray.remote(num_cpus=0)
+        class _WeightStore:
+            def __init__(self) -> None:
+                self.weights: dict[int, Any] = {}
+
+            def set(self, version: int, state) -> None:
+                self.weights[version] = state
+
+            def get(self, version: int):
+                return self.weights.get(version)
+
+            def delete(self, version: int) -> None:
+                self.weights.pop(version, None)
+
+            def versions(self) -> list[int]:
+                return list(self.weights)
+
+        return cls(_WeightStore.remote())
+
+    def __getitem__(self, version: int):
+        import ray
+
+        state = ray.get(self.store.get.remote(version))
+        if state is None:
+            raise KeyError(version)
+        return state
+
+    def __setitem__(self, version: int, state) -> None:
+        import ray
+
+        ray.get(self.store.set.remote(version, state))
+
+    def __delitem__(self, version: int) -> None:
+        import ray
+
+        ray.get(self.store.delete.remote(version))
+
+    def keys(self) -> list[int]:
+        import ray
+
+        return ray.get(self.store.versions.remote())
 
 
 # --- the env of a collection worker --------------------------------------------------------------
@@ -168,7 +222,7 @@ class Job:
 
 
 class _JobList:
-    """A fixed list of jobs with the queue interface the env uses (ray backend, tests)."""
+    """A fixed list of jobs with the queue interface the env uses (tests, one-off envs)."""
 
     def __init__(self, jobs: Sequence[Job]) -> None:
         self._jobs = list(jobs)
@@ -276,7 +330,7 @@ class CollectEnv(DrivingEnv):
 
 def make_collect_env(jobs: Any, worker: int = 0, **env_kwargs: Any) -> CollectEnv:
     """Env factory of one worker (picklable through `functools.partial`)."""
-    one_math_thread()
+    worker_init()
     return CollectEnv(jobs, worker=worker, **env_kwargs)
 
 
@@ -526,6 +580,7 @@ class EpisodeCollector:
         if self.cfg.backend == "ray":
             import ray
 
+            self._jobs, self._weights = None, {}
             if ray.is_initialized():
                 ray.shutdown()
 
@@ -538,24 +593,49 @@ class EpisodeCollector:
         self._collector = self._iter = None
 
     def _shared(self):
-        """(job queue, weights dict) shared with the workers."""
+        """(job queue, weights dict) shared with the workers: a Ray queue and weight store on the
+        Ray backend, a multiprocessing manager's otherwise, plain objects in this process."""
         if self._jobs is None:
-            if self.cfg.workers == 0:
+            if self.cfg.backend == "ray":
+                self._ray_init()
+                from ray.util.queue import Queue
+
+                self._jobs = Queue(actor_options={"num_cpus": 0})  # no CPU slot of the workers
+                self._weights = RayWeights.create()
+            elif self.cfg.workers == 0:
                 self._jobs, self._weights = queue_lib.Queue(), {}
             else:
                 import multiprocessing
+                from multiprocessing.managers import SyncManager
 
                 with children_ignore_sigint():  # the trainer decides how a Ctrl-C stops
-                    self._manager = multiprocessing.get_context("spawn").Manager()
+                    self._manager = SyncManager(ctx=multiprocessing.get_context("spawn"))
+                    self._manager.start(die_with_parent)
                 self._jobs, self._weights = self._manager.Queue(), self._manager.dict()
         return self._jobs, self._weights
 
-    def _start(self, ray_jobs: list[Job] | None = None) -> None:
+    def _ray_init(self) -> None:
+        """Connect to Ray (a local instance with one CPU per worker unless `ray_address`). This
+        process owns the connection, so TorchRL's collector does not shut Ray down with itself
+        and the queue, the weight store and the remote collectors live across rounds."""
+        import ray
+
+        if not ray.is_initialized():
+            cfg = self.cfg
+            init = (
+                {"address": cfg.ray_address}
+                if cfg.ray_address
+                else {"num_cpus": max(cfg.workers, 1), "include_dashboard": False}
+            )
+            with children_ignore_sigint():  # Ray's daemons leave Ctrl-C to this process
+                ray.init(**init, log_to_driver=True)
+
+    def _start(self) -> None:
         with children_ignore_sigint():  # workers leave Ctrl-C to the process that owns them
-            self._build_collector(ray_jobs)
+            self._build_collector()
         self._iter = iter(self._collector)
 
-    def _build_collector(self, ray_jobs: list[Job] | None) -> None:
+    def _build_collector(self) -> None:
         from torchrl.collectors import Collector, MultiSyncCollector
 
         cfg = self.cfg
@@ -564,18 +644,11 @@ class EpisodeCollector:
         if cfg.backend == "ray":
             from torchrl.collectors.distributed import RayCollector
 
-            weights = {v: self._weights[v] for v in {j.version for j in ray_jobs} if v}
+            jobs, weights = self._shared()
             env_fns = [
-                functools.partial(
-                    make_collect_env, list(ray_jobs[w::n]), worker=w, **self.env_kwargs
-                )
+                functools.partial(make_collect_env, jobs, worker=w, **self.env_kwargs)
                 for w in range(n)
             ]
-            init = (
-                {"address": cfg.ray_address}
-                if cfg.ray_address
-                else {"num_cpus": n, "include_dashboard": False}
-            )
             warnings.filterwarnings(
                 "ignore", message="The policy is not an nn.Module"
             )  # factory policies
@@ -592,7 +665,6 @@ class EpisodeCollector:
                 * n
                 * RAY_ENDLESS_BATCHES,  # -1 means 0 batches there
                 sync=False,
-                ray_init_config=init,
                 remote_configs={"num_cpus": 1},
             )
         else:
@@ -629,8 +701,7 @@ class EpisodeCollector:
             raise ValueError(
                 "EpisodeCollector was built without planner_cfg: it cannot run a planner"
             )
-        if self.cfg.backend != "ray":
-            self._shared()
+        self._shared()
         self.version += 1
         state = {k: v.detach().cpu().clone() for k, v in planner.state_dict().items()}
         for old in [v for v in list(self._weights.keys()) if v < self.version - 1]:
@@ -683,17 +754,13 @@ class EpisodeCollector:
         try:
             pending = sorted(todo.values(), key=lambda j: j.episode)
             while todo:
-                if cfg.backend == "ray":
-                    self._stop_collector()
-                    self._start(ray_jobs=pending)
-                else:
-                    jobs, _ = self._shared()
-                    for job in pending:
-                        jobs.put(job)
-                    if self._collector is None:
-                        self._start()
+                jobs, _ = self._shared()
+                for job in pending:
+                    jobs.put(job)
+                if self._collector is None:
+                    self._start()
                 assembler = EpisodeAssembler()
-                queue_empty = cfg.backend == "ray"  # ray: the jobs were dealt up front
+                queue_empty = False
                 try:
                     while todo:
                         results = assembler.add(next(self._iter))
@@ -748,8 +815,6 @@ class EpisodeCollector:
                             yield result
                     pending = sorted(todo.values(), key=lambda j: j.episode)
                     continue
-                if cfg.backend == "ray":
-                    self._stop_collector()
         finally:
             if todo:  # the caller stopped early: unstarted jobs leave the queue, in-flight ones are ignored
                 self._drain_queue()
@@ -758,10 +823,8 @@ class EpisodeCollector:
 
     def _drain_queue(self) -> set[int]:
         """Episode ids of the jobs still queued (removed from the queue)."""
-        if self.cfg.backend == "ray" or self._jobs is None:
-            return (
-                set()
-            )  # ray: jobs are dealt up front; every unfinished one was in a dead worker's list
+        if self._jobs is None:
+            return set()
         out = set()
         while True:
             try:

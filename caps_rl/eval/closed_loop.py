@@ -21,8 +21,7 @@ import numpy as np
 
 from caps_rl.eval.metrics import DT, EpisodeLog, episode_metrics, error_row
 from caps_rl.eval.policies import Driver, make_driver, route_from
-from caps_rl.stops import children_ignore_sigint
-from caps_rl.threads import one_math_thread
+from caps_rl.stops import children_ignore_sigint, worker_init
 
 TRAFFIC_RADIUS = 50.0  # [m] vehicles this close count as the ego's surrounding traffic (efficiency)
 LATERAL_MARGIN = 0.2  # [m] extra lateral clearance for "in the ego's path" (TTC)
@@ -358,7 +357,7 @@ def run_suite(
         else:
             ctx = get_context("spawn")
             pool = ProcessPoolExecutor(
-                max_workers=min(workers, len(specs)), mp_context=ctx, initializer=one_math_thread
+                max_workers=min(workers, len(specs)), mp_context=ctx, initializer=worker_init
             )
             try:
                 with children_ignore_sigint():  # the workers start on submit

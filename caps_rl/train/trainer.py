@@ -265,6 +265,7 @@ class ContinualTrainer:
         self._wandb_mode, self._wandb_path = "disabled", "disabled"
         self._episode_collector = None
         self._guard = StopGuard()  # replaced by the active one while run() runs
+        self._active_round = 0  # the round run_round is in (for the stop message)
         self._check_frozen()
         self._build()
 
@@ -830,6 +831,7 @@ class ContinualTrainer:
 
     def run_round(self, r: int) -> dict:
         cfg = self.cfg
+        self._active_round = r
         t0 = time.perf_counter()
         rec: dict[str, Any] = {"round": r}
         self._round_slots = []
@@ -863,6 +865,7 @@ class ContinualTrainer:
             m = self.stage1(r)
             self.logger.log_scalars(r, m)
             rec["stage1_loss"] = m.get("stage1/loss")
+            rec["stage1_perplexity"] = m.get("stage1/perplexity")
             lap("stage1")
         st = self.sampler_stats()
         self.logger.log_scalars(r, st["scalars"])
@@ -880,6 +883,9 @@ class ContinualTrainer:
                 plans=self._plans_of(examples),
             )
         rec["clusters_used"] = int((st["counts"] > 0).sum())
+        labelled = int(st["counts"].sum())
+        rec["largest_cluster_share"] = float(st["counts"].max() / labelled) if labelled else None
+        rec["max_cluster_probability"] = float(st["probs"].max()) if len(st["probs"]) else None
         lap("sampler_log")
         self._phase(r, "stage2")
         m = self.stage2(r)
@@ -1018,7 +1024,7 @@ class ContinualTrainer:
 
         ck = latest_checkpoint(self.run_dir)
         where = f"the last complete checkpoint is {ck}" if ck else "no round was completed"
-        return f"{stop} in round {self.round}: {where}; rerun the same command to resume"
+        return f"{stop} in round {self._active_round}: {where}; rerun the same command to resume"
 
     # ------------------------------------------------------------------ reporting
     @staticmethod

@@ -188,20 +188,42 @@ def test_assembler_drops_an_episode_whose_frames_were_lost():
 
 
 @pytest.mark.slow
-def test_ray_backend_collects_on_a_local_ray_instance():
-    import ray  # noqa: F401  (the [ray] extra: `make test` installs it; missing ray fails here)
+def test_ray_backend_keeps_its_collectors_across_calls_and_equals_the_process_backend():
+    """Two collect calls (two rounds, the learner driving in the second) on one local Ray instance
+    run on the same remote collectors, fed through the Ray job queue, and give exactly the samples
+    the process backend gives for the same jobs."""
+    import ray  # (the [ray] extra: `make test` installs it; missing ray fails here)
 
-    specs = suite("train_mix", n_episodes=2, seed=0)
-    cfg = CollectConfig(workers=2, backend="ray", progress=False, max_episode_s=1.0)
+    specs = suite("train_mix", n_episodes=4, seed=0)
+    planner = Planner(tiny_planner_config()).eval()
+    rounds = [([0, 1], 1.0), ([1_000_000, 1_000_001], 0.0)]  # (episode ids, beta)
+
+    def collect(backend: str) -> list:
+        cfg = CollectConfig(workers=2, backend=backend, progress=False, max_episode_s=SHORT_S)
+        out, collectors = [], []
+        with EpisodeCollector(cfg, planner_cfg=planner.cfg) as collector:
+            for r, (ids, beta) in enumerate(rounds):
+                results = collector.collect(
+                    specs[2 * r : 2 * r + 2], episode_ids=ids, beta=beta, planner=planner
+                )
+                out += sorted((res for res in results), key=lambda res: res.episode)
+                collectors.append(collector._collector)
+        assert collectors[0] is collectors[1], f"{backend}: the collector was rebuilt"
+        return out
+
     try:
-        episodes, stats = collect_episodes(specs, cfg=cfg)
+        on_ray = collect("ray")
     finally:
-        import ray
-
         ray.shutdown()
-    assert stats.episodes == 2 and stats.dropped == 0
-    for i, ep in enumerate(episodes):
-        check_episode(ep, i)
+    on_processes = collect("process")
+    assert [r.episode for r in on_ray] == [0, 1, 1_000_000, 1_000_001]
+    for a, b in zip(on_ray, on_processes, strict=True):
+        assert a.samples is not None and b.samples is not None, (a.error, b.error)
+        check_episode(a.samples, a.episode)
+        assert set(a.samples.keys(True, True)) == set(b.samples.keys(True, True))
+        for key in a.samples.keys(True, True):
+            assert torch.equal(a.samples[key], b.samples[key]), (a.episode, key)
+    assert not bool(on_ray[2].samples["expert_driven"].any())  # the learner drove round 2
 
 
 def test_a_worker_killed_with_sigkill_is_replaced_and_its_episode_dropped():

@@ -86,6 +86,7 @@ def _drive(run_dir: Path, phase: str, sig: str) -> subprocess.CompletedProcess:
         if proc.poll() is None:
             os.killpg(proc.pid, signal.SIGKILL)
     assert _group_gone(proc.pid), "processes of the stopped run are still running"
+    # (after a SIGKILL of the trainer too: its workers and manager die with their parent)
     return subprocess.CompletedProcess(proc.args, proc.returncode, out, err)
 
 

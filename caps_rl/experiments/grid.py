@@ -1,0 +1,327 @@
+"""The benchmark grid: one continual run per (preset, variant, seed) cell, cached and resumable.
+
+A cell trains with `ContinualTrainer` on the preset's budget (the same for every cell of a table)
+and then evaluates its final planner on the grid's final suites (`bench220` for the tables, `val`
+for choices). A finished cell is one small JSON under ``results/<preset>/`` (config, commit, wall
+time per phase, per-round history, every scenario row of every final eval) and its final planner
+beside it; both are committed, so anyone can regenerate the report or evaluate the planner.
+
+Caching. A cell whose JSON exists is skipped. A cell interrupted in training resumes through the
+trainer's own exact resume (same run dir); one interrupted in its final evaluation reuses the
+suites already evaluated. So a grid can be completed over several sittings and machines.
+
+Variants. A variant is a name for a list of continual_train overrides (``GridConfig.variants``);
+a plain sampler name means ``sampler.name=<name>``. ``expert`` is the privileged rule-based
+planner evaluated on the same suites (no training; one "seed").
+"""
+
+from __future__ import annotations
+
+import shutil
+import subprocess
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from caps_rl.config import SAMPLERS, ConfigError, as_dict
+
+CONFIG_DIR = Path(__file__).resolve().parents[2] / "configs"
+REPO_ROOT = CONFIG_DIR.parent
+EXPERT = "expert"
+PERCEPTIONS = ("privileged",)
+FINAL_SUITES = ("val", "bench220")
+CELL_FORMAT = "caps-rl-cell/1"
+PHASES = ("collect", "stage1", "sampler_log", "stage2", "eval", "checkpoint")
+
+
+@dataclass
+class GridConfig:
+    """What `scripts/benchmark.py` runs (configs/grid.yaml): cells = variants x seeds."""
+
+    action: str = "run"  # run | report
+    preset: str = "bench"
+    samplers: list[str] = field(default_factory=lambda: ["uniform", "caps"])
+    seeds: list[int] = field(default_factory=lambda: [0, 1, 2])
+    perception: str = "privileged"
+    final_suites: list[str] = field(default_factory=lambda: ["bench220"])
+    final_limit: int | None = None  # cut each final suite to n scenarios (smoke runs only)
+    eval_workers: int = 2
+    results_dir: str = "results"
+    runs_dir: str = "runs/benchmark"
+    docs: str = "docs/results.md"
+    overrides: list[str] = field(default_factory=list)  # extra continual_train overrides
+    variants: dict[str, list[str]] = field(default_factory=dict)
+
+
+def load_grid_config(argv: list[str]) -> GridConfig:
+    """configs/grid.yaml with ``key=value`` overrides (lists as ``[a,b]``); a first argument
+    ``run`` or ``report`` sets ``action``. ConfigError naming the key for anything bad.
+
+    Not Hydra's command line: there, ``preset=...`` would select a config group of this file
+    (configs/preset/ exists for continual_train), while here it is a plain key.
+    """
+    from omegaconf import OmegaConf
+    from omegaconf.errors import OmegaConfBaseException
+
+    argv = list(argv)
+    if argv and argv[0] in ("run", "report"):
+        argv[0] = f"action={argv[0]}"
+    for arg in argv:
+        if "=" not in arg:
+            raise ConfigError(arg, "expected key=value (or a first argument run / report)")
+    try:
+        cfg = OmegaConf.merge(
+            OmegaConf.structured(GridConfig),
+            OmegaConf.load(CONFIG_DIR / "grid.yaml"),
+            OmegaConf.from_dotlist(argv),
+        )
+    except OmegaConfBaseException as exc:
+        key = getattr(exc, "full_key", None) or "grid"
+        raise ConfigError(str(key), str(exc).splitlines()[0]) from None
+    return to_grid_config(cfg)
+
+
+def to_grid_config(cfg: Any) -> GridConfig:
+    """A validated GridConfig from a DictConfig / dict; ConfigError naming the key."""
+    from omegaconf import OmegaConf
+
+    if not isinstance(cfg, GridConfig):
+        cfg = OmegaConf.to_object(OmegaConf.merge(OmegaConf.structured(GridConfig), cfg))
+    if cfg.action not in ("run", "report"):
+        raise ConfigError("action", f"unknown value {cfg.action!r}; valid: run, report")
+    if not (CONFIG_DIR / "preset" / f"{cfg.preset}.yaml").is_file():
+        known = sorted(p.stem for p in (CONFIG_DIR / "preset").glob("*.yaml"))
+        raise ConfigError("preset", f"unknown preset {cfg.preset!r}; valid: {', '.join(known)}")
+    for name in cfg.samplers:
+        variant_overrides(cfg, name)  # raises for an unknown name
+    if not cfg.seeds or any(not isinstance(s, int) or s < 0 for s in cfg.seeds):
+        raise ConfigError("seeds", f"must be a non-empty list of ints >= 0, got {cfg.seeds!r}")
+    if len(set(cfg.seeds)) != len(cfg.seeds):
+        raise ConfigError("seeds", f"has repeats: {cfg.seeds!r}")
+    if cfg.perception not in PERCEPTIONS:
+        raise ConfigError(
+            "perception", f"unknown {cfg.perception!r}; valid: {', '.join(PERCEPTIONS)}"
+        )
+    for suite in cfg.final_suites:
+        if suite not in FINAL_SUITES:
+            raise ConfigError(
+                "final_suites", f"unknown suite {suite!r}; valid: {', '.join(FINAL_SUITES)}"
+            )
+    if cfg.final_limit is not None and cfg.final_limit < 1:
+        raise ConfigError("final_limit", f"must be null or >= 1, got {cfg.final_limit}")
+    if cfg.eval_workers < 0:
+        raise ConfigError("eval_workers", f"must be >= 0, got {cfg.eval_workers}")
+    return cfg
+
+
+def variant_overrides(grid: GridConfig, name: str) -> list[str]:
+    """The continual_train overrides of a variant (ConfigError for an unknown name)."""
+    if name in grid.variants:
+        return list(grid.variants[name])
+    if name in SAMPLERS:
+        return [f"sampler.name={name}"]
+    if name == EXPERT:
+        return []
+    valid = sorted({*grid.variants, *SAMPLERS, EXPERT})
+    raise ConfigError("samplers", f"unknown variant {name!r}; valid: {', '.join(valid)}")
+
+
+def compose_train_config(overrides: list[str]):
+    """The validated `TrainConfig` of configs/continual_train.yaml with `overrides` (Hydra syntax)."""
+    from hydra import compose, initialize_config_dir
+    from hydra.core.global_hydra import GlobalHydra
+    from hydra.errors import HydraException
+    from omegaconf.errors import OmegaConfBaseException
+
+    from caps_rl.config import register as register_train
+    from caps_rl.config import to_config, validate
+
+    register_train()
+    try:
+        if GlobalHydra.instance().is_initialized():  # inside a @hydra.main app: same search path
+            cfg = compose(config_name="continual_train", overrides=overrides)
+        else:
+            with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base=None):
+                cfg = compose(config_name="continual_train", overrides=overrides)
+    except (HydraException, OmegaConfBaseException) as exc:
+        raise ConfigError(
+            "overrides", f"{' '.join(overrides)}: {str(exc).splitlines()[0]}"
+        ) from None
+    train = to_config(cfg)
+    validate(train)
+    return train
+
+
+# ----------------------------------------------------------------------------- one cell
+
+
+def cell_name(variant: str, seed: int, perception: str = "privileged") -> str:
+    tail = "" if perception == "privileged" else f"_{perception}"
+    return f"{variant}_seed{seed}{tail}"
+
+
+def cell_path(grid: GridConfig, variant: str, seed: int) -> Path:
+    return (
+        Path(grid.results_dir) / grid.preset / f"{cell_name(variant, seed, grid.perception)}.json"
+    )
+
+
+def cell_overrides(grid: GridConfig, variant: str, seed: int) -> list[str]:
+    run_dir = Path(grid.runs_dir) / grid.preset / cell_name(variant, seed, grid.perception)
+    return [
+        f"preset={grid.preset}",
+        *variant_overrides(grid, variant),
+        *grid.overrides,
+        f"seed={seed}",
+        f"run_dir={run_dir}",
+        "eval.final=false",  # the grid evaluates the final planner itself, on every final suite
+    ]
+
+
+def git_commit() -> dict:
+    """The commit the cell ran at, and whether the tree had uncommitted changes."""
+
+    def git(*args: str) -> str:
+        out = subprocess.run(
+            ["git", *args], cwd=REPO_ROOT, capture_output=True, text=True, check=False
+        )
+        return out.stdout.strip() if out.returncode == 0 else ""
+
+    return {"commit": git("rev-parse", "HEAD") or None, "dirty": bool(git("status", "--porcelain"))}
+
+
+def final_eval(
+    policy: str,
+    suite: str,
+    limit: int | None,
+    workers: int,
+    *,
+    checkpoint=None,
+    cache: Path | None = None,
+) -> dict:
+    """`policy` over a final suite (cached in `cache`): overall, families and every scenario row."""
+    from caps_rl.eval.closed_loop import run_suite
+    from caps_rl.eval.metrics import aggregate
+    from caps_rl.eval.report import write_json_atomic
+    from caps_rl.sim.scenarios import FAMILIES
+    from caps_rl.train.trainer import eval_specs
+
+    if cache is not None and cache.is_file():
+        import json
+
+        return json.loads(cache.read_text())
+    specs = eval_specs(suite, limit)
+    kwargs = {"checkpoint": str(checkpoint)} if checkpoint is not None else {}
+    t0 = time.perf_counter()
+    rows = run_suite(specs, policy, workers=workers, progress=False, driver_kwargs=kwargs)
+    result = aggregate(rows, family_order=FAMILIES)
+    result["scenarios"] = rows
+    result["suite"], result["limit"] = suite, limit
+    result["wall_s"] = time.perf_counter() - t0
+    if cache is not None:
+        write_json_atomic(str(cache), result)
+    return result
+
+
+def run_cell(grid: GridConfig, variant: str, seed: int, print_fn=print) -> dict:
+    """Train (or resume) and evaluate one cell; write its JSON and planner; return the record."""
+    import json
+
+    from caps_rl.eval.report import write_json_atomic
+
+    path = cell_path(grid, variant, seed)
+    if path.is_file():
+        print_fn(f"[grid] {path} exists: cell skipped")
+        return json.loads(path.read_text())
+    t0 = time.perf_counter()
+    record: dict[str, Any] = {
+        "format": CELL_FORMAT,
+        "cell": {
+            "preset": grid.preset,
+            "variant": variant,
+            "seed": seed,
+            "perception": grid.perception,
+        },
+        **git_commit(),
+    }
+    if variant == EXPERT:
+        run_dir = Path(grid.runs_dir) / grid.preset / cell_name(variant, seed, grid.perception)
+        run_dir.mkdir(parents=True, exist_ok=True)
+        evals = {
+            s: final_eval(
+                EXPERT, s, grid.final_limit, grid.eval_workers, cache=run_dir / f"final_{s}.json"
+            )
+            for s in grid.final_suites
+        }
+        train_s, history, config, planner_file = 0.0, [], None, None
+    else:
+        from caps_rl.train.trainer import ContinualTrainer
+
+        cfg = compose_train_config(cell_overrides(grid, variant, seed))
+        print_fn(f"[grid] cell {variant} seed {seed}: {cfg.rounds} rounds in {cfg.run_dir}")
+        t_train = time.perf_counter()
+        summary = ContinualTrainer(cfg, print_fn=print_fn).run()
+        train_s = time.perf_counter() - t_train
+        last = summary["rounds"] - 1
+        planner = Path(cfg.run_dir) / "models" / f"round_{last:04d}" / "planner.pt"
+        evals = {
+            s: final_eval(
+                "checkpoint",
+                s,
+                grid.final_limit,
+                grid.eval_workers,
+                checkpoint=planner,
+                cache=Path(cfg.run_dir) / "eval" / f"grid_final_{s}.json",
+            )
+            for s in grid.final_suites
+        }
+        history, config = summary["history"], as_dict(cfg)
+        planner_file = path.with_suffix(".planner.pt")
+        path.parent.mkdir(parents=True, exist_ok=True)
+        shutil.copyfile(planner, planner_file)
+    phases = {p: sum(float(h.get(f"{p}_s") or 0.0) for h in history) for p in PHASES}
+    final_s = {s: float(e.get("wall_s", 0.0)) for s, e in evals.items()}
+    total = time.perf_counter() - t0
+    record.update(
+        config=config,
+        history=history,
+        evals=evals,
+        planner=None if planner_file is None else planner_file.name,
+        wall_s={
+            "phases": phases,
+            "training": sum(phases.values()),
+            "final_eval": final_s,
+            "cell": total,
+            # what the grid adds beyond the trainer and the final evals (compose, copies, JSON)
+            "grid_overhead": max(total - train_s - sum(final_s.values()), 0.0),
+        },
+    )
+    path.parent.mkdir(parents=True, exist_ok=True)
+    write_json_atomic(str(path), record)
+    print_fn(f"[grid] wrote {path} ({total:.0f} s)")
+    return record
+
+
+def run_grid(grid: GridConfig, print_fn=print) -> list[dict]:
+    """Every cell of the grid, in (variant, seed) order; finished cells are skipped."""
+    out = []
+    for variant in grid.samplers:
+        seeds = grid.seeds[:1] if variant == EXPERT else grid.seeds
+        for seed in seeds:
+            out.append(run_cell(grid, variant, seed, print_fn=print_fn))
+    return out
+
+
+__all__ = [
+    "EXPERT",
+    "GridConfig",
+    "cell_path",
+    "compose_train_config",
+    "final_eval",
+    "load_grid_config",
+    "run_cell",
+    "run_grid",
+    "to_grid_config",
+    "variant_overrides",
+]

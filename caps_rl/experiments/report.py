@@ -1,0 +1,426 @@
+"""`docs/results.md` and `results/<preset>/summary.json` from the committed cell JSONs.
+
+Everything here is a pure function of the cell files: the same files give the same document, byte
+for byte (fixed bootstrap seed, fixed number formats, sorted keys, PNGs without timestamps).
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Iterable, Mapping, Sequence
+from pathlib import Path
+
+import numpy as np
+
+from caps_rl.experiments.stats import BOOT_SEED, CI_LEVEL, N_BOOT, hierarchical_bootstrap
+
+SUMMARY_FILE = "summary.json"
+TABLE1 = ("expert", "uniform", "endpoint", "anchor", "per", "caps")
+TABLE2 = ("caps", "caps_no_agents", "caps_no_agents_map")
+# the paper's own figures (privileged input, Bench2Drive's 220 short scenarios in CARLA): theirs,
+# printed beside ours for reference, never mixed into our statistics
+PAPER_TABLE1 = {  # (DS, SR %): the paper's Tables I and III
+    "expert": (82.37, 84.29),
+    "uniform": (62.26, 54.16),
+    "endpoint": (59.63, 48.23),
+    "anchor": (62.60, 51.83),
+    "per": (61.18, 50.26),
+    "caps": (68.91, 56.97),
+}
+PAPER_TABLE2 = {  # (completion time s, RC %, SR %, DS): the paper's Table II
+    "uniform": (71.4, 92.3, 48.2, 59.5),
+    "caps_no_agents": (69.3, 90.1, 51.8, 66.6),
+    "caps_no_agents_map": (74.4, 89.8, 49.7, 63.8),
+    "caps": (50.0, 97.3, 52.9, 66.7),
+}
+LABELS = {
+    "expert": "Expert (privileged rule-based)",
+    "uniform": "Uniform (no clustering)",
+    "endpoint": "End-point k-means",
+    "anchor": "Anchor k-means",
+    "per": "PER (imitation loss)",
+    "caps": "CAPS",
+    "caps_no_agents": "CAPS, no agent context",
+    "caps_no_agents_map": "CAPS, no agent / map context",
+}
+METRICS = ("sr", "ds", "rc", "collision", "timeout", "completion_time_s", "min_ttc_s")
+
+
+# ----------------------------------------------------------------------------- cells
+
+
+def load_cells(results_dir: str | Path, preset: str) -> list[dict]:
+    """Every cell JSON of a preset, in file-name order (the summary file aside)."""
+    folder = Path(results_dir) / preset
+    if not folder.is_dir():
+        return []
+    files = sorted(p for p in folder.glob("*.json") if p.name != SUMMARY_FILE)
+    return [json.loads(p.read_text()) for p in files]
+
+
+def row_value(row: Mapping, metric: str) -> float:
+    """One scenario's value of a metric (percent for rates; NaN where it has none). A scenario
+    that errored counts as a failure with no route completed."""
+    ok = row.get("status", "ok") == "ok"
+    if metric == "sr":
+        return 100.0 * bool(ok and row.get("success"))
+    if metric == "ds":
+        return 100.0 * float(row.get("ds") or 0.0) if ok else 0.0
+    if metric == "rc":
+        return 100.0 * float(row.get("rc") or 0.0) if ok else 0.0
+    if metric == "collision":
+        hits = int(row.get("vehicle_collisions") or 0) + int(row.get("static_collisions") or 0)
+        return 100.0 * (ok and hits > 0)
+    if metric == "timeout":
+        return 100.0 * bool(ok and row.get("timeout"))
+    if metric in ("completion_time_s", "min_ttc_s"):
+        v = row.get(metric)
+        return float(v) if ok and v is not None else float("nan")
+    raise ValueError(f"unknown metric {metric!r}; valid: {', '.join(METRICS)}")
+
+
+def _by_variant(cells: Iterable[Mapping], suite: str) -> dict[str, list[Mapping]]:
+    out: dict[str, list[Mapping]] = {}
+    for c in cells:
+        if suite in c.get("evals", {}):
+            out.setdefault(c["cell"]["variant"], []).append(c)
+    for v in out.values():
+        v.sort(key=lambda c: c["cell"]["seed"])
+    return out
+
+
+def _ci(cells: Sequence[Mapping], suite: str, metric: str, keep=lambda row: True) -> list[float]:
+    per_seed = [
+        np.array([row_value(r, metric) for r in c["evals"][suite]["scenarios"] if keep(r)])
+        for c in cells
+    ]
+    ci = hierarchical_bootstrap(per_seed)
+    return None if any(np.isnan(x) for x in ci) else [round(x, 4) for x in ci]
+
+
+def summarize(cells: Iterable[Mapping], suite: str = "bench220") -> dict:
+    """``{"samplers": {variant: {"seeds", "sr", "ds", "rc", "rare_sr", "families", ...}}}``: each
+    figure ``[mean, lo, hi]`` in percent (times in s), lo/hi the 95 % CI over seeds and scenarios."""
+    from caps_rl.sim.scenarios import FAMILIES, RARE_FAMILIES
+
+    out: dict[str, dict] = {}
+    for variant, group in sorted(_by_variant(cells, suite).items()):
+        entry: dict = {"seeds": [c["cell"]["seed"] for c in group]}
+        entry["scenarios"] = len(group[0]["evals"][suite]["scenarios"])
+        for m in METRICS:
+            entry[m] = _ci(group, suite, m)
+        entry["rare_sr"] = _ci(group, suite, "sr", lambda r: r["family"] in RARE_FAMILIES)
+        present = {r["family"] for r in group[0]["evals"][suite]["scenarios"]}
+        entry["families"] = {
+            f: {"sr": _ci(group, suite, "sr", lambda r, f=f: r["family"] == f)}
+            for f in FAMILIES
+            if f in present
+        }
+        out[variant] = entry
+    return {
+        "suite": suite,
+        "ci": {"level": CI_LEVEL, "resamples": N_BOOT, "seed": BOOT_SEED},
+        "samplers": out,
+    }
+
+
+# ----------------------------------------------------------------------------- formatting
+
+
+def _fmt(ci: Sequence[float] | None, digits: int = 1) -> str:
+    if ci is None or any(np.isnan(x) for x in ci):
+        return "–"
+    m, lo, hi = ci
+    return f"{m:.{digits}f} [{lo:.{digits}f}, {hi:.{digits}f}]"
+
+
+def _table(header: Sequence[str], rows: Sequence[Sequence[str]]) -> str:
+    lines = ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|"]
+    lines += ["| " + " | ".join(r) + " |" for r in rows]
+    return "\n".join(lines)
+
+
+def _seeds(entry: Mapping | None) -> str:
+    return "–" if entry is None else str(len(entry["seeds"]))
+
+
+def _metric_rows(s: Mapping, variants, keys, paper: Mapping, paper_fmt) -> list[list[str]]:
+    """One row per variant: label, seeds, each metric's CI, the paper's figures (or a dash)."""
+    return [
+        [
+            LABELS.get(v, v),
+            _seeds(s.get(v)),
+            *(_fmt(s.get(v) and s[v][k]) for k in keys),
+            paper_fmt(paper[v]) if v in paper else "–",
+        ]
+        for v in variants
+    ]
+
+
+def table1(summary: Mapping) -> str:
+    from caps_rl.sim.scenarios import FAMILIES
+
+    s = summary["samplers"]
+    head = ["sampler", "seeds", "DS", "SR %", "RC %", "rare SR %", "paper DS / SR"]
+    rows = _metric_rows(
+        s, TABLE1, ("ds", "sr", "rc", "rare_sr"), PAPER_TABLE1, lambda p: f"{p[0]:.2f} / {p[1]:.2f}"
+    )
+    fam_head = ["sampler", *FAMILIES]
+    fam_rows = [
+        [
+            LABELS.get(v, v),
+            *(_fmt(s[v]["families"].get(f, {}).get("sr"), 0) if v in s else "–" for f in FAMILIES),
+        ]
+        for v in TABLE1
+    ]
+    return _table(head, rows) + "\n\nPer-family success rate (%):\n\n" + _table(fam_head, fam_rows)
+
+
+def table2(summary: Mapping) -> str:
+    head = [
+        "model",
+        "seeds",
+        "completion time s",
+        "RC %",
+        "SR %",
+        "DS",
+        "paper time / RC / SR / DS",
+    ]
+    rows = _metric_rows(
+        summary["samplers"],
+        TABLE2,
+        ("completion_time_s", "rc", "sr", "ds"),
+        PAPER_TABLE2,
+        lambda p: " / ".join(f"{x:.1f}" for x in p),
+    )
+    return _table(head, rows)
+
+
+def table3(summary: Mapping) -> str:
+    s = summary["samplers"]
+    head = ["sampler", "completion time s", "collisions %", "timeouts %", "min TTC s"]
+    order = [v for v in (*TABLE1, *TABLE2) if v in s]
+    order = list(dict.fromkeys(order)) + sorted(v for v in s if v not in order)
+    rows = [
+        [
+            LABELS.get(v, v),
+            *(_fmt(s[v][k]) for k in ("completion_time_s", "collision", "timeout", "min_ttc_s")),
+        ]
+        for v in order
+    ]
+    return _table(head, rows)
+
+
+def settings_table(val_summary: Mapping) -> str:
+    s = val_summary["samplers"]
+    rows = [
+        [
+            v,
+            _seeds(s[v]),
+            _fmt(s[v]["sr"]),
+            _fmt(s[v]["ds"]),
+            _fmt(s[v]["rare_sr"]),
+            _fmt(s[v]["timeout"]),
+        ]
+        for v in sorted(s)
+        if v.startswith("caps") or v == "uniform"
+    ]
+    return _table(["variant (val)", "seeds", "SR %", "DS", "rare SR %", "timeouts %"], rows)
+
+
+def drawn_table(cells: Iterable[Mapping]) -> str:
+    """Per variant: what stage II drew (rare-family and critical-frame share of the draws, mean
+    over rounds and seeds) and, for clustering samplers, the clusters of the last round."""
+    groups: dict[str, list[Mapping]] = {}
+    for c in cells:
+        if c.get("history"):
+            groups.setdefault(c["cell"]["variant"], []).append(c)
+
+    def mean(key: str, group, last: bool = False) -> str:
+        vals = []
+        for c in group:
+            hist = c["history"][-1:] if last else c["history"]
+            vals += [h[key] for h in hist if h.get(key) is not None]
+        return "–" if not vals else f"{float(np.mean(vals)):.3g}"
+
+    rows = [
+        [
+            v,
+            mean("draw_rare_share", g),
+            mean("draw_critical_share", g),
+            mean("clusters_used", g, last=True),
+            mean("largest_cluster_share", g, last=True),
+            mean("stage1_perplexity", g, last=True),
+        ]
+        for v, g in sorted(groups.items())
+    ]
+    head = [
+        "variant",
+        "rare-family share of draws",
+        "critical share of draws",
+        "clusters used (last round)",
+        "largest cluster share",
+        "codebook perplexity",
+    ]
+    return _table(head, rows)
+
+
+# ----------------------------------------------------------------------------- plots
+
+
+def _savefig(fig, path: Path) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=100, metadata={"Software": None})  # no version or date: reproducible
+
+
+def plot_family_sr(summary: Mapping, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from caps_rl.sim.scenarios import FAMILIES
+
+    s = summary["samplers"]
+    names = [v for v in (*TABLE1, *TABLE2) if v in s]
+    names = list(dict.fromkeys(names))
+    fig, ax = plt.subplots(figsize=(12, 4))
+    width = 0.8 / max(len(names), 1)
+    x = np.arange(len(FAMILIES))
+    for i, v in enumerate(names):
+        ci = np.array([s[v]["families"].get(f, {}).get("sr", [np.nan] * 3) for f in FAMILIES])
+        ax.bar(
+            x + i * width,
+            ci[:, 0],
+            width,
+            label=LABELS.get(v, v),
+            yerr=[ci[:, 0] - ci[:, 1], ci[:, 2] - ci[:, 0]],
+            capsize=2,
+        )
+    ax.set_xticks(x + 0.4 - width / 2, FAMILIES, rotation=30, ha="right")
+    ax.set_ylabel("success rate % (95 % CI)")
+    ax.set_ylim(0, 105)
+    ax.legend(fontsize=7, ncol=3)
+    ax.set_title(f"{summary['suite']}: success rate per family")
+    fig.tight_layout()
+    _savefig(fig, path)
+    plt.close(fig)
+
+
+def plot_learning_curve(cells: Iterable[Mapping], path: Path) -> None:
+    """Periodic eval SR (the preset evaluates on val) against stage II draws, mean over seeds."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    curves: dict[str, dict[int, list[float]]] = {}
+    for c in cells:
+        if not c.get("history") or not c.get("config"):
+            continue
+        per_round = c["config"]["stage2"]["steps"] * c["config"]["stage2"]["batch_size"]
+        for h in c["history"]:
+            if h.get("eval_sr") is not None:
+                draws = (h["round"] + 1) * per_round
+                curves.setdefault(c["cell"]["variant"], {}).setdefault(draws, []).append(
+                    h["eval_sr"]
+                )
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for v, pts in sorted(curves.items()):
+        xs = sorted(pts)
+        ax.plot(xs, [float(np.mean(pts[x])) for x in xs], marker="o", label=LABELS.get(v, v))
+    ax.set_xlabel("stage II draws (samples)")
+    ax.set_ylabel("SR % on the periodic eval suite")
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    _savefig(fig, path)
+    plt.close(fig)
+
+
+# ----------------------------------------------------------------------------- the document
+
+
+def _dump(obj) -> str:
+    return json.dumps(obj, indent=1, sort_keys=True, allow_nan=False, default=str) + "\n"
+
+
+def write_report(results_dir: str | Path, preset: str, docs: str | Path) -> dict:
+    """Write docs (markdown + PNGs beside it) and results/<preset>/summary.json; return the
+    bench220 summary."""
+    cells = load_cells(results_dir, preset)
+    bench = summarize(cells, "bench220")
+    val = summarize(cells, "val")
+    docs = Path(docs)
+    fam_png = docs.with_name(f"{preset}_family_sr.png")
+    curve_png = docs.with_name(f"{preset}_val_curve.png")
+    plot_family_sr(bench, fam_png)
+    plot_learning_curve(cells, curve_png)
+    commits = sorted({c.get("commit") or "unknown" for c in cells})
+    budget = next((c["config"] for c in cells if c.get("config")), None)
+    lines = [
+        f"# caps-bench results: preset `{preset}`",
+        "",
+        "Generated by `python scripts/benchmark.py report preset=" + preset + "` from the cell "
+        f"JSONs in `{Path(results_dir) / preset}` ({len(cells)} cells; commits: "
+        + ", ".join(f"`{c[:10]}`" for c in commits)
+        + "). Do not edit by hand.",
+        "",
+        "Every figure is a mean with its 95 % confidence interval `[lo, hi]`: a two-level "
+        f"bootstrap ({N_BOOT} resamples, seed {BOOT_SEED}) that resamples the training seeds with "
+        "replacement and then, inside each drawn seed, its scenarios with replacement "
+        "(`caps_rl/experiments/stats.py`). Rates are percent of scenarios; a scenario that errored "
+        "counts as a failure. The paper's figures (CARLA, Bench2Drive) are theirs, for reference.",
+        "",
+    ]
+    if budget is not None:
+        lines += [
+            "Budget of every cell: "
+            f"{budget['rounds']} rounds x {budget['collect']['episodes_per_round']} episodes, "
+            f"stage I {budget['stage1']['steps']} x {budget['stage1']['batch_size']}, "
+            f"stage II {budget['stage2']['steps']} x {budget['stage2']['batch_size']} per round, "
+            f"encoder d_model {budget['model']['encoder']['d_model']}.",
+            "",
+        ]
+    lines += [
+        "## Table I: samplers on bench220",
+        "",
+        table1(bench),
+        "",
+        f"![per-family SR]({fam_png.name})",
+        "",
+        "## Table II: context ablations on bench220",
+        "",
+        table2(bench),
+        "",
+        "## Table III: how the episodes ended (bench220)",
+        "",
+        table3(bench),
+        "",
+        "## CAPS settings on val (the choice for Table I is made here)",
+        "",
+        settings_table(val),
+        "",
+        "## What stage II drew",
+        "",
+        drawn_table(cells),
+        "",
+        "## Learning curve on val",
+        "",
+        f"![SR on val against stage II draws]({curve_png.name})",
+        "",
+    ]
+    docs.parent.mkdir(parents=True, exist_ok=True)
+    docs.write_text("\n".join(lines))
+    summary = {
+        "samplers": bench["samplers"],
+        "suite": "bench220",
+        "ci": bench["ci"],
+        "val": val["samplers"],
+    }
+    out = Path(results_dir) / preset / SUMMARY_FILE
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(_dump(summary))
+    return bench
+
+
+__all__ = ["load_cells", "row_value", "summarize", "write_report"]

@@ -1,0 +1,25 @@
+# scripts/benchmark.py: the benchmark grid (cells = samplers x seeds on one preset) and its report.
+#   python scripts/benchmark.py preset=bench samplers=[uniform,endpoint,anchor,per,caps] seeds=[0,1,2]
+#   python scripts/benchmark.py report preset=bench
+# Schema: caps_rl/experiments/grid.py::GridConfig (OmegaConf: `preset` is this file's key, while the
+# preset itself is the config group configs/preset/ of continual_train). Finished cells are skipped.
+
+action: run
+preset: bench
+samplers: [expert, uniform, endpoint, anchor, per, caps]
+seeds: [0, 1, 2]
+perception: privileged
+final_suites: [bench220]   # [val] for the CAPS settings sweep: choices are made on val only
+final_limit: null
+eval_workers: 2
+results_dir: results
+runs_dir: runs/benchmark
+docs: docs/results.md
+overrides: []
+# a variant = a name for continual_train overrides; a plain sampler name is sampler.name=<name>
+variants:
+  caps: [sampler.name=caps]   # the setting chosen on val goes here (docs/results.md says which)
+  caps_alpha0.25: [sampler.name=caps, sampler.alpha=0.25]
+  caps_alpha0.5: [sampler.name=caps, sampler.alpha=0.5]
+  caps_alpha1: [sampler.name=caps, sampler.alpha=1.0]
+  caps_effective_number: [sampler.name=caps, sampler.weighting=effective_number]

@@ -1,0 +1,40 @@
+"""The benchmark grid and its report (thin: parse, call caps_rl.experiments).
+
+    python scripts/benchmark.py preset=bench samplers=[uniform,endpoint,anchor,per,caps] seeds=[0,1,2]
+    python scripts/benchmark.py report preset=bench        # docs/results.md from results/bench/*.json
+
+Config: configs/grid.yaml on caps_rl/experiments/grid.py::GridConfig, key=value overrides. Every cell
+is cached: a re-run skips finished cells and resumes an interrupted one. Bad values exit with status 2
+naming the key.
+"""
+
+from __future__ import annotations
+
+import sys
+
+from caps_rl.config import ConfigError
+
+EXIT_BAD_INPUT = 2
+
+
+def main(argv: list[str]) -> None:
+    from caps_rl.experiments.grid import load_grid_config, run_grid
+    from caps_rl.experiments.report import write_report
+
+    try:
+        grid = load_grid_config(argv)
+    except ConfigError as exc:
+        print(f"benchmark.py: config error: {exc}", file=sys.stderr)
+        sys.exit(EXIT_BAD_INPUT)
+    if grid.action == "run":
+        try:
+            run_grid(grid)
+        except ConfigError as exc:  # a cell's continual_train config (preset, variant overrides)
+            print(f"benchmark.py: config error: {exc}", file=sys.stderr)
+            sys.exit(EXIT_BAD_INPUT)
+    write_report(grid.results_dir, grid.preset, grid.docs)
+    print(f"wrote {grid.docs}")
+
+
+if __name__ == "__main__":
+    main(sys.argv[1:])

@@ -1,0 +1,120 @@
+"""scripts/benchmark.py end to end on the smoke preset: cells run, are cached, resume, and the
+report regenerates byte for byte from the cell JSONs alone."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from caps_rl.config import ConfigError
+from caps_rl.experiments.grid import GridConfig, compose_train_config, to_grid_config
+
+ROOT = Path(__file__).resolve().parents[2]
+SCRIPT = ROOT / "scripts" / "benchmark.py"
+
+pytestmark = pytest.mark.slow
+
+
+def _bench(tmp_path: Path, *args: str) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [
+            sys.executable,
+            str(SCRIPT),
+            *args,
+            f"results_dir={tmp_path / 'results'}",
+            f"runs_dir={tmp_path / 'runs'}",
+            f"docs={tmp_path / 'docs' / 'results.md'}",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=1200,
+        cwd=tmp_path,
+    )
+
+
+def test_preset_is_a_config_group_under_the_command_line():
+    smoke = compose_train_config(["preset=smoke"])
+    assert smoke.rounds == 2 and smoke.model.encoder.d_model == 16 and smoke.eval.suite == "val"
+    assert compose_train_config(["preset=smoke", "rounds=3"]).rounds == 3  # the command line wins
+    assert compose_train_config([]).rounds == 3  # no preset: the default run
+
+
+@pytest.mark.parametrize(
+    "key, value",
+    [
+        ("preset", "nope"),
+        ("samplers", ["caps", "bogus"]),
+        ("seeds", []),
+        ("seeds", [1, 1]),
+        ("final_suites", ["quick"]),
+        ("action", "jump"),
+    ],
+)
+def test_bad_grid_values_name_the_key(key, value):
+    with pytest.raises(ConfigError, match=key):
+        to_grid_config({**GridConfig().__dict__, key: value})
+
+
+def test_smoke_grid_runs_caches_and_reports_byte_for_byte(tmp_path):
+    args = [
+        "preset=smoke",
+        "samplers=[expert,uniform,caps]",
+        "seeds=[0,1]",
+        "final_suites=[val,bench220]",
+        "final_limit=3",
+        "eval_workers=0",
+    ]
+    res = _bench(tmp_path, *args)
+    assert res.returncode == 0, res.stdout[-3000:] + res.stderr[-3000:]
+    results = tmp_path / "results" / "smoke"
+    cells = sorted(p.name for p in results.glob("*_seed*.json"))
+    assert cells == [
+        "caps_seed0.json",
+        "caps_seed1.json",
+        "expert_seed0.json",
+        "uniform_seed0.json",
+        "uniform_seed1.json",
+    ]
+    cell = json.loads((results / "caps_seed1.json").read_text())
+    assert cell["cell"] == {
+        "preset": "smoke",
+        "variant": "caps",
+        "seed": 1,
+        "perception": "privileged",
+    }
+    assert cell["config"]["sampler"]["name"] == "caps" and cell["config"]["seed"] == 1
+    assert cell["commit"] and len(cell["history"]) == 2
+    assert set(cell["evals"]) == {"val", "bench220"}
+    assert len(cell["evals"]["bench220"]["scenarios"]) == 3
+    assert (results / cell["planner"]).is_file()
+    assert cell["wall_s"]["grid_overhead"] >= 0 and cell["wall_s"]["training"] > 0
+
+    summary = json.loads((results / "summary.json").read_text())
+    for name in ("expert", "uniform", "caps"):
+        entry = summary["samplers"][name]
+        for key in ("sr", "ds", "rc"):
+            mean, lo, hi = entry[key]
+            assert lo <= mean <= hi
+        # final_limit=3 is one scenario of each of the first three families (none of them rare)
+        assert entry["rare_sr"] is None
+        assert list(entry["families"]) == ["cruise", "dense", "merge"]
+    assert summary["samplers"]["expert"]["sr"][0] > summary["samplers"]["uniform"]["sr"][0]
+    assert summary["samplers"]["caps"]["seeds"] == [0, 1]
+    doc = (tmp_path / "docs" / "results.md").read_text()
+    for title in ("Table I", "Table II", "Table III", "CAPS settings on val", "What stage II drew"):
+        assert title in doc
+    assert (tmp_path / "docs" / "smoke_family_sr.png").stat().st_size > 1000
+
+    # re-run: every cell is cached (nothing trains), and the report is the same, byte for byte
+    before = {p: p.read_bytes() for p in (tmp_path / "docs").iterdir()}
+    before[results / "summary.json"] = (results / "summary.json").read_bytes()
+    again = _bench(tmp_path, *args)
+    assert again.returncode == 0, again.stderr[-3000:]
+    assert again.stdout.count("cell skipped") == 5 and "rounds in" not in again.stdout
+    report = _bench(tmp_path, "report", "preset=smoke")
+    assert report.returncode == 0, report.stderr[-3000:]
+    assert {p: p.read_bytes() for p in before} == before
