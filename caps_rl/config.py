@@ -79,6 +79,7 @@ class CollectConfig:
         None  # null: start a local Ray instance; e.g. "auto", "ray://host:10001"
     )
     episodes_per_round: int = 6
+    envs_per_worker: int = 1  # envs each worker steps together (the learner plans them as a batch)
     max_worker_restarts: int = (
         4  # per round: collectors rebuilt after a worker process died, at most
     )
@@ -310,6 +311,7 @@ def validate(cfg: TrainConfig) -> None:
 
     c = cfg.collect
     _number("collect.workers", c.workers, 0, integer=True)
+    _number("collect.envs_per_worker", c.envs_per_worker, 1, integer=True)
     _choice("collect.backend", c.backend, BACKENDS)
     if c.backend == "ray" and c.workers < 1:
         raise ConfigError("collect.workers", "collect.backend=ray needs collect.workers >= 1")

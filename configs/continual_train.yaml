@@ -28,6 +28,7 @@ collect:
   backend: process    # process | ray
   ray_address: null   # ray only; null starts a local Ray instance
   episodes_per_round: 6
+  envs_per_worker: 1  # envs a worker steps together; the learner plans for them in one batch
   max_worker_restarts: 4
   max_episode_s: null  # cap on scenario time limits [s] (smoke runs); null: the scenarios' own (15-20 s)
   beta:

@@ -334,6 +334,22 @@ def make_collect_env(jobs: Any, worker: int = 0, **env_kwargs: Any) -> CollectEn
     return CollectEnv(jobs, worker=worker, **env_kwargs)
 
 
+def make_worker_env(jobs: Any, worker: int = 0, envs: int = 1, **env_kwargs: Any):
+    """The env(s) of worker `worker`: one `CollectEnv`, or `envs` of them stepped together in a
+    TorchRL `SerialEnv` (batch [envs]), so the learner's plans run as one batch. Each env takes its
+    own jobs from the queue and carries its own id (`worker * envs + e`) in `WORKER_KEY`."""
+    if envs == 1:
+        return make_collect_env(jobs, worker=worker, **env_kwargs)
+    from torchrl.envs import SerialEnv
+
+    worker_init()
+    fns = [
+        functools.partial(CollectEnv, jobs, worker=worker * envs + e, **env_kwargs)
+        for e in range(envs)
+    ]
+    return SerialEnv(envs, fns)
+
+
 # --- episode assembly ------------------------------------------------------------------------------
 
 
@@ -494,7 +510,10 @@ class CollectConfig:
     sync: bool = False  # process backend: MultiSyncCollector (True) or MultiAsyncCollector
     beta: float = 1.0  # probability that the expert drives an episode
     seed: int = 0  # seed of the per-episode driver draw
-    frames_per_batch: int = FRAMES_PER_BATCH  # per worker
+    frames_per_batch: int = FRAMES_PER_BATCH  # per env
+    envs_per_worker: int = (
+        1  # envs a worker steps together: the learner plans for them in one batch
+    )
     max_restarts: int = 3  # collectors rebuilt after a worker died, per call, before giving up
     ray_address: str | None = None  # None: start a local Ray instance
     max_episode_s: float | None = (
@@ -511,6 +530,8 @@ class CollectConfig:
             raise ValueError("collect.backend=ray needs collect.workers >= 1")
         if not 0.0 <= self.beta <= 1.0:
             raise ValueError(f"collect.beta must be in [0, 1], got {self.beta}")
+        if self.envs_per_worker < 1:
+            raise ValueError(f"collect.envs_per_worker must be >= 1, got {self.envs_per_worker}")
         if self.frames_per_batch < 1:
             raise ValueError(f"collect.frames_per_batch must be >= 1, got {self.frames_per_batch}")
         if self.max_restarts < 0:
@@ -640,13 +661,14 @@ class EpisodeCollector:
 
         cfg = self.cfg
         n = max(cfg.workers, 1)
+        k = cfg.envs_per_worker
         opts = dict(total_frames=-1, auto_register_policy_transforms=False)
         if cfg.backend == "ray":
             from torchrl.collectors.distributed import RayCollector
 
             jobs, weights = self._shared()
             env_fns = [
-                functools.partial(make_collect_env, jobs, worker=w, **self.env_kwargs)
+                functools.partial(make_worker_env, jobs, worker=w, envs=k, **self.env_kwargs)
                 for w in range(n)
             ]
             warnings.filterwarnings(
@@ -660,9 +682,10 @@ class EpisodeCollector:
                 policy_factory=functools.partial(make_policy, self.planner_cfg, weights),
                 collector_class=Collector,
                 collector_kwargs={"auto_register_policy_transforms": False},
-                frames_per_batch=cfg.frames_per_batch * n,
+                frames_per_batch=cfg.frames_per_batch * n * k,
                 total_frames=cfg.frames_per_batch
                 * n
+                * k
                 * RAY_ENDLESS_BATCHES,  # -1 means 0 batches there
                 sync=False,
                 remote_configs={"num_cpus": 1},
@@ -673,25 +696,27 @@ class EpisodeCollector:
             if cfg.workers == 0:  # the env runs in this thread: idling would only stall the caller
                 kwargs.setdefault("drain_sleep_s", 0.0)
             env_fns = [
-                functools.partial(make_collect_env, jobs, worker=w, **kwargs) for w in range(n)
+                functools.partial(make_worker_env, jobs, worker=w, envs=k, **kwargs)
+                for w in range(n)
             ]
             factory = functools.partial(make_policy, self.planner_cfg, weights)
+            per_worker = cfg.frames_per_batch * k  # a multiple of the worker's env batch
             if cfg.workers == 0:
                 self._collector = Collector(
-                    env_fns[0], policy=factory(), frames_per_batch=cfg.frames_per_batch, **opts
+                    env_fns[0], policy=factory(), frames_per_batch=per_worker, **opts
                 )
             elif cfg.sync:
                 self._collector = MultiSyncCollector(
                     env_fns,
                     policy_factory=[factory] * n,
-                    frames_per_batch=cfg.frames_per_batch * n,
+                    frames_per_batch=per_worker * n,
                     **opts,
                 )
             else:
                 self._collector = LosslessAsyncCollector(
                     env_fns,
                     policy_factory=[factory] * n,
-                    frames_per_batch=cfg.frames_per_batch,
+                    frames_per_batch=per_worker,
                     **opts,
                 )
 
@@ -750,7 +775,7 @@ class EpisodeCollector:
         )
         t0 = time.perf_counter()
         restarts = 0
-        n_workers = max(cfg.workers, 1)
+        n_envs = max(cfg.workers, 1) * cfg.envs_per_worker  # the env ids frames carry
         try:
             pending = sorted(todo.values(), key=lambda j: j.episode)
             while todo:
@@ -768,7 +793,7 @@ class EpisodeCollector:
                             queue_empty = True
                             assembler.idle_batches.clear()  # count idle batches from now on
                         if queue_empty and all(
-                            assembler.idle_batches.get(w, 0) >= 2 for w in range(n_workers)
+                            assembler.idle_batches.get(w, 0) >= 2 for w in range(n_envs)
                         ):
                             # every worker idled twice since the queue emptied: what is left was lost
                             results += [
@@ -907,5 +932,6 @@ __all__ = [
     "expert_drives",
     "iter_episodes",
     "make_collect_env",
+    "make_worker_env",
     "make_policy",
 ]

@@ -597,6 +597,7 @@ class ContinualTrainer:
             c = self.cfg.collect
             ccfg = CollectConfig(
                 workers=c.workers,
+                envs_per_worker=c.envs_per_worker,
                 backend=c.backend,
                 seed=self.cfg.seed * 7919,
                 max_restarts=c.max_worker_restarts,

@@ -253,3 +253,27 @@ def test_a_worker_killed_with_sigkill_is_replaced_and_its_episode_dropped():
     for e, r in results.items():
         if r.samples is not None:
             check_episode(r.samples, e)
+
+
+def test_several_envs_per_worker_collect_the_same_episodes_as_one():
+    """Two envs stepped together in one worker (a SerialEnv, the learner planning both in one
+    batch): every job is collected once, complete; expert-driven episodes are bit for bit those of
+    one env per worker, and learner-driven ones run through the batched planner."""
+    specs = [ScenarioSpec("cruise", s) for s in range(3)] + [ScenarioSpec("merge", 7)]
+    planner = Planner(tiny_planner_config()).eval()
+
+    def collect(envs: int, beta: float) -> dict:
+        cfg = CollectConfig(workers=1, envs_per_worker=envs, progress=False, max_episode_s=SHORT_S)
+        with EpisodeCollector(cfg, planner_cfg=planner.cfg) as collector:
+            out = {r.episode: r for r in collector.collect(specs, beta=beta, planner=planner)}
+        assert sorted(out) == [0, 1, 2, 3] and all(r.samples is not None for r in out.values())
+        for e, r in out.items():
+            check_episode(r.samples, e)
+        return out
+
+    one, two = collect(1, beta=1.0), collect(2, beta=1.0)
+    for e in one:
+        for key in one[e].samples.keys(True, True):
+            assert torch.equal(one[e].samples[key], two[e].samples[key]), (e, key)
+    learner = collect(2, beta=0.0)
+    assert not any(bool(r.samples["expert_driven"].any()) for r in learner.values())
