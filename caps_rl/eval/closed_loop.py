@@ -123,6 +123,109 @@ def _make_scenario(spec):
     return Scenario(spec)
 
 
+class EpisodeRun:
+    """One scenario being driven, step by step, with its log recorded as it goes.
+
+    ``run_episode`` drives one with one driver; ``run_lockstep`` drives several side by side so
+    that a learned planner plans for all of them in one batch. Both record the same log.
+    """
+
+    FIELDS = ("t", "x", "y", "heading", "speed", "progress_m", "offroad", "ttc", "traffic_speed")
+
+    def __init__(
+        self,
+        spec,
+        scenario_factory: Callable[[Any], Any] = _make_scenario,
+        max_steps: int | None = None,
+        on_step: Callable[[Any], None] | None = None,
+    ) -> None:
+        self.spec = spec
+        self.scenario = scenario_factory(spec)  # a Scenario is reset by its constructor
+        self.limit = (
+            max_steps
+            if max_steps is not None
+            else int(math.ceil(self.scenario.time_limit_s / DT)) + STEP_SLACK
+        )
+        self.on_step = on_step
+        self.rec: dict[str, list] = {k: [] for k in self.FIELDS}
+        self.n_vehicle = self.n_static = 0
+        self._prev = {"collided_vehicle": False, "collided_static": False}
+        self.steps = 0
+        self.status = self._record()
+
+    @property
+    def done(self) -> bool:
+        return bool(self.status["done"])
+
+    def _record(self) -> dict:
+        scenario, rec = self.scenario, self.rec
+        ego = scenario.ego
+        st = scenario.status()
+        rec["t"].append(float(scenario.time_s))
+        rec["x"].append(float(ego.position[0]))
+        rec["y"].append(float(ego.position[1]))
+        rec["heading"].append(float(ego.heading))
+        rec["speed"].append(float(ego.speed))
+        rec["progress_m"].append(float(scenario.progress_m()))
+        rec["offroad"].append(bool(st["offroad"]))
+        rec["ttc"].append(leader_ttc(scenario))
+        rec["traffic_speed"].append(traffic_speed(scenario))
+        # count collision events (rising edges), whether the flags latch or not
+        prev = self._prev
+        self.n_vehicle += int(bool(st["collided_vehicle"]) and not prev["collided_vehicle"])
+        self.n_static += int(bool(st["collided_static"]) and not prev["collided_static"])
+        prev["collided_vehicle"] = bool(st["collided_vehicle"])
+        prev["collided_static"] = bool(st["collided_static"])
+        if self.on_step is not None:
+            self.on_step(scenario)
+        return st
+
+    def step(self, accel: float, steer: float, driver_name: str = "driver") -> None:
+        if self.steps >= self.limit:
+            raise RuntimeError(
+                f"scenario {self.spec} not done after {self.steps} steps "
+                f"(time limit {self.scenario.time_limit_s} s)"
+            )
+        if not (math.isfinite(accel) and math.isfinite(steer)):
+            raise ValueError(
+                f"driver {driver_name!r} returned a non-finite action ({accel}, {steer})"
+            )
+        self.scenario.step(float(accel), float(steer))
+        self.steps += 1
+        self.status = self._record()
+
+    def log(self, policy: str) -> EpisodeLog:
+        arr = {k: np.asarray(v) for k, v in self.rec.items()}
+        heading = arr["heading"]
+        # realised accel / yaw rate: backward differences, the first state repeats the first step's
+        accel = np.diff(arr["speed"], prepend=arr["speed"][:1]) / DT
+        yaw_rate = np.diff(np.unwrap(heading), prepend=heading[:1]) / DT
+        if len(accel) > 1:
+            accel[0], yaw_rate[0] = accel[1], yaw_rate[1]
+        return EpisodeLog(
+            t=arr["t"],
+            x=arr["x"],
+            y=arr["y"],
+            heading=heading,
+            speed=arr["speed"],
+            accel=accel,
+            yaw_rate=yaw_rate,
+            progress_m=arr["progress_m"],
+            offroad=arr["offroad"],
+            ttc=arr["ttc"],
+            traffic_speed=arr["traffic_speed"],
+            n_vehicle_collisions=self.n_vehicle,
+            n_static_collisions=self.n_static,
+            route_length_m=float(self.scenario.route_length_m),
+            time_limit_s=float(self.scenario.time_limit_s),
+            completed=bool(self.status["completed"]),
+            timeout=bool(self.status["timeout"]),
+            family=self.spec.family,
+            seed=int(self.spec.seed),
+            policy=policy,
+        )
+
+
 def run_episode(
     spec,
     driver: Driver,
@@ -136,98 +239,63 @@ def run_episode(
     never ends: exceeding it raises RuntimeError. ``on_step(scenario)`` is called after reset and
     after every step (e.g. to render frames).
     """
-    scenario = scenario_factory(spec)  # a Scenario is reset by its constructor, ready to run
-    driver.reset(scenario)
-    limit = (
-        max_steps
-        if max_steps is not None
-        else int(math.ceil(scenario.time_limit_s / DT)) + STEP_SLACK
-    )
+    run = EpisodeRun(spec, scenario_factory, max_steps, on_step)
+    driver.reset(run.scenario)
+    name = getattr(driver, "name", type(driver).__name__)
+    while not run.done:
+        accel, steer = driver.act(run.scenario)
+        run.step(accel, steer, name)
+    return run.log(name)
 
-    rec: dict[str, list] = {
-        k: []
-        for k in (
-            "t",
-            "x",
-            "y",
-            "heading",
-            "speed",
-            "progress_m",
-            "offroad",
-            "ttc",
-            "traffic_speed",
-        )
-    }
-    n_vehicle = n_static = 0
-    prev = {"collided_vehicle": False, "collided_static": False}
 
-    def record() -> dict:
-        nonlocal n_vehicle, n_static
-        ego = scenario.ego
-        st = scenario.status()
-        rec["t"].append(float(scenario.time_s))
-        rec["x"].append(float(ego.position[0]))
-        rec["y"].append(float(ego.position[1]))
-        rec["heading"].append(float(ego.heading))
-        rec["speed"].append(float(ego.speed))
-        rec["progress_m"].append(float(scenario.progress_m()))
-        rec["offroad"].append(bool(st["offroad"]))
-        rec["ttc"].append(leader_ttc(scenario))
-        rec["traffic_speed"].append(traffic_speed(scenario))
-        # count collision events (rising edges), whether the flags latch or not
-        n_vehicle += int(bool(st["collided_vehicle"]) and not prev["collided_vehicle"])
-        n_static += int(bool(st["collided_static"]) and not prev["collided_static"])
-        prev["collided_vehicle"] = bool(st["collided_vehicle"])
-        prev["collided_static"] = bool(st["collided_static"])
-        if on_step is not None:
-            on_step(scenario)
-        return st
+def run_lockstep(
+    specs: Sequence,
+    driver,
+    scenario_factory: Callable[[Any], Any] = _make_scenario,
+) -> list[EpisodeLog | BaseException]:
+    """Drive every spec side by side with copies of a batch-planning driver (``PlannerDriver``):
+    at each step, the episodes due a replan get their plans from one batched planner call.
 
-    status = record()
-    steps = 0
-    while not status["done"]:
-        if steps >= limit:
-            raise RuntimeError(
-                f"scenario {spec} not done after {steps} steps (time limit {scenario.time_limit_s} s)"
-            )
-        accel, steer = driver.act(scenario)
-        if not (math.isfinite(accel) and math.isfinite(steer)):
-            raise ValueError(
-                f"driver {driver.name!r} returned a non-finite action ({accel}, {steer})"
-            )
-        scenario.step(float(accel), float(steer))
-        steps += 1
-        status = record()
-
-    arr = {k: np.asarray(v) for k, v in rec.items()}
-    heading = arr["heading"]
-    # realised accel / yaw rate: backward differences, the first state repeats the first step's
-    accel = np.diff(arr["speed"], prepend=arr["speed"][:1]) / DT
-    yaw_rate = np.diff(np.unwrap(heading), prepend=heading[:1]) / DT
-    if len(accel) > 1:
-        accel[0], yaw_rate[0] = accel[1], yaw_rate[1]
-    return EpisodeLog(
-        t=arr["t"],
-        x=arr["x"],
-        y=arr["y"],
-        heading=heading,
-        speed=arr["speed"],
-        accel=accel,
-        yaw_rate=yaw_rate,
-        progress_m=arr["progress_m"],
-        offroad=arr["offroad"],
-        ttc=arr["ttc"],
-        traffic_speed=arr["traffic_speed"],
-        n_vehicle_collisions=n_vehicle,
-        n_static_collisions=n_static,
-        route_length_m=float(scenario.route_length_m),
-        time_limit_s=float(scenario.time_limit_s),
-        completed=bool(status["completed"]),
-        timeout=bool(status["timeout"]),
-        family=spec.family,
-        seed=int(spec.seed),
-        policy=getattr(driver, "name", type(driver).__name__),
-    )
+    Returns one log per spec, or the exception that ended that spec's episode (the others go on).
+    """
+    runs: list[EpisodeRun | None] = []
+    slots = []
+    out: list[EpisodeLog | BaseException | None] = [None] * len(specs)
+    for i, spec in enumerate(specs):
+        try:
+            run = EpisodeRun(spec, scenario_factory)
+            slot = driver.fork()
+            slot.reset(run.scenario)
+        except Exception as exc:  # noqa: BLE001 - this spec's row carries it
+            out[i], run, slot = exc, None, None
+        runs.append(run)
+        slots.append(slot)
+    active = [i for i, r in enumerate(runs) if r is not None and not r.done]
+    while active:
+        due = [i for i in active if slots[i].wants_plan()]
+        if due:
+            scenes = {}
+            for i in due:
+                try:
+                    scenes[i] = slots[i].scene(runs[i].scenario)
+                except Exception as exc:  # noqa: BLE001
+                    out[i] = exc
+            plans = driver.plan_scenes(list(scenes.values())) if scenes else []
+            for i, plan in zip(scenes, plans, strict=True):
+                slots[i].take_plan(runs[i].scenario, plan)
+        for i in active:
+            if out[i] is not None:
+                continue
+            try:
+                accel, steer = slots[i].track(runs[i].scenario)
+                runs[i].step(accel, steer, driver.name)
+            except Exception as exc:  # noqa: BLE001
+                out[i] = exc
+        active = [i for i in active if out[i] is None and not runs[i].done]
+    for i, run in enumerate(runs):
+        if out[i] is None:
+            out[i] = run.log(driver.name)
+    return out
 
 
 # ----------------------------------------------------------------------------- a suite
@@ -322,6 +390,39 @@ def evaluate_spec(
     return row
 
 
+def evaluate_specs(
+    specs: Sequence,
+    policy,
+    driver_kwargs: dict | None = None,
+    video_dir: str | None = None,
+    scenario_factory: Callable[[Any], Any] | None = None,
+) -> list[dict]:
+    """Several scenarios -> their rows: side by side in lock-step (``run_lockstep``) when the
+    driver plans in batches and no videos are asked for, one after the other otherwise."""
+    specs = list(specs)
+    key = (_policy_name(policy), repr(sorted((driver_kwargs or {}).items())))
+    try:
+        if _WORKER.get("key") != key:
+            _WORKER["driver"] = _build_driver(policy, driver_kwargs)
+            _WORKER["key"] = key
+        driver = _WORKER["driver"]
+    except Exception:  # noqa: BLE001 - evaluate_spec turns it into error rows
+        driver = None
+    if len(specs) == 1 or video_dir or not hasattr(driver, "plan_scenes"):
+        return [evaluate_spec(s, policy, driver_kwargs, video_dir, scenario_factory) for s in specs]
+    rows = []
+    for spec, log in zip(
+        specs, run_lockstep(specs, driver, scenario_factory or _make_scenario), strict=True
+    ):
+        if isinstance(log, BaseException):
+            row = error_row(spec.family, spec.seed, driver.name, f"{type(log).__name__}: {log}")
+            row["traceback"] = "".join(traceback.format_exception(log, limit=-6))
+        else:
+            row = episode_metrics(log)
+        rows.append(row)
+    return rows
+
+
 def run_suite(
     specs: Sequence,
     policy: str | Callable[..., Driver],
@@ -330,52 +431,73 @@ def run_suite(
     driver_kwargs: dict | None = None,
     video_dir: str | None = None,
     scenario_factory: Callable[[Any], Any] | None = None,
+    batch: int = 1,
 ) -> list[dict]:
     """Run every spec closed loop; rows in the order of ``specs``.
 
     ``policy`` is a registry name (``make_driver``) or a picklable driver factory. ``workers`` <= 1
-    runs in this process; more uses that many 'spawn' worker processes. A scenario that raises, or
-    a worker that dies, gives an error row for that scenario. ``video_dir``: GIFs of failures.
-    ``scenario_factory(spec)`` replaces ``Scenario`` (tests; must be picklable with workers > 1).
+    runs in this process; more uses that many 'spawn' worker processes. ``batch`` > 1 hands each
+    worker runs of that many consecutive scenarios, driven in lock-step so that a learned planner
+    plans for all of them in one batch (rule-based drivers run them one after the other). A
+    scenario that raises, or a worker that dies, gives an error row for that scenario.
+    ``video_dir``: GIFs of failures. ``scenario_factory(spec)`` replaces ``Scenario`` (tests; must
+    be picklable with workers > 1).
     """
     from tqdm import tqdm
 
     specs = list(specs)
     if workers < 0:
         raise ValueError(f"workers must be >= 0, got {workers}")
+    if isinstance(batch, bool) or not isinstance(batch, int) or batch < 1:
+        raise ValueError(f"batch must be an int >= 1, got {batch!r}")
     _build_driver(policy, driver_kwargs)  # fail fast (bad name / kwargs) before any rollout
     name = _policy_name(policy)
     rows: list[dict | None] = [None] * len(specs)
+    chunks = [list(range(i, min(i + batch, len(specs)))) for i in range(0, len(specs), batch)]
     bar = tqdm(
         total=len(specs), desc=f"eval {name}", unit="scn", disable=not progress, dynamic_ncols=True
     )
+
+    def run(chunk: list[int]) -> list[dict]:
+        picked = [specs[i] for i in chunk]
+        return evaluate_specs(picked, policy, driver_kwargs, video_dir, scenario_factory)
+
     try:
-        if workers <= 1 or len(specs) <= 1:
-            for i, spec in enumerate(specs):
-                rows[i] = evaluate_spec(spec, policy, driver_kwargs, video_dir, scenario_factory)
-                bar.update(1)
+        if workers <= 1 or len(chunks) <= 1:
+            for chunk in chunks:
+                for i, row in zip(chunk, run(chunk), strict=True):
+                    rows[i] = row
+                bar.update(len(chunk))
         else:
             ctx = get_context("spawn")
             pool = ProcessPoolExecutor(
-                max_workers=min(workers, len(specs)), mp_context=ctx, initializer=worker_init
+                max_workers=min(workers, len(chunks)), mp_context=ctx, initializer=worker_init
             )
             try:
                 with children_ignore_sigint():  # the workers start on submit
                     futures = {
                         pool.submit(
-                            evaluate_spec, spec, policy, driver_kwargs, video_dir, scenario_factory
-                        ): i
-                        for i, spec in enumerate(specs)
+                            evaluate_specs,
+                            [specs[i] for i in chunk],
+                            policy,
+                            driver_kwargs,
+                            video_dir,
+                            scenario_factory,
+                        ): chunk
+                        for chunk in chunks
                     }
                 for fut in as_completed(futures):
-                    i = futures[fut]
+                    chunk = futures[fut]
                     try:
-                        rows[i] = fut.result()
+                        out = fut.result()
                     except BrokenProcessPool as exc:
-                        rows[i] = error_row(
-                            specs[i].family, specs[i].seed, name, f"worker died: {exc}"
-                        )
-                    bar.update(1)
+                        out = [
+                            error_row(specs[i].family, specs[i].seed, name, f"worker died: {exc}")
+                            for i in chunk
+                        ]
+                    for i, row in zip(chunk, out, strict=True):
+                        rows[i] = row
+                    bar.update(len(chunk))
             except BaseException:  # a stop or a bug here: do not wait for the rest of the suite
                 workers_now = list((pool._processes or {}).values())  # no public handle on them
                 pool.shutdown(wait=False, cancel_futures=True)

@@ -14,6 +14,7 @@ per episode, so results do not depend on which worker ran which scenario.
 
 from __future__ import annotations
 
+import copy
 import os
 from collections.abc import Callable
 from typing import TYPE_CHECKING, Any, Protocol, runtime_checkable
@@ -82,12 +83,25 @@ class PlanDriver:
         raise NotImplementedError
 
     def act(self, scenario: Scenario) -> tuple[float, float]:
+        if self.wants_plan():
+            self.take_plan(scenario, self.plan(scenario))
+        return self.track(scenario)
+
+    # act() in three parts, so that a runner can plan for several scenarios in one batch
+    def wants_plan(self) -> bool:
+        """Whether this step replans (every ``replan_every`` steps, and before the first)."""
         if self.tracker is None:
             raise RuntimeError(f"{type(self).__name__}.act called before reset(scenario)")
+        return self.plan_world is None or self._step % self.replan_every == 0
+
+    def take_plan(self, scenario: Scenario, plan_ego) -> None:
+        """Adopt a plan [15, 4] in the ego frame of the current state."""
+        x, y, heading, _ = _ego_pose(scenario)
+        self.plan_world = plan_to_world(np.asarray(plan_ego, dtype=np.float64), x, y, heading)
+
+    def track(self, scenario: Scenario) -> tuple[float, float]:
+        """(accel, steer) that follow the current plan from the current state."""
         x, y, heading, speed = _ego_pose(scenario)
-        if self.plan_world is None or self._step % self.replan_every == 0:
-            plan_ego = np.asarray(self.plan(scenario), dtype=np.float64)
-            self.plan_world = plan_to_world(plan_ego, x, y, heading)
         self._step += 1
         return self.tracker.act(self.plan_world, x, y, heading, speed)
 
@@ -316,15 +330,33 @@ class PlannerDriver(PlanDriver):
         self.recorder.reset()
 
     def plan(self, scenario: Scenario) -> np.ndarray:
-        import torch
+        return self.plan_scenes([self.scene(scenario)])[0]
 
+    def scene(self, scenario: Scenario):
+        """The planner's input at a replan (records this frame of the scene history)."""
         from caps_rl.models.planner import PLANNER_IN_KEYS
         from caps_rl.sim.scene import build_scene
 
         self.recorder.record(scenario)
-        scene = build_scene(self.recorder, scenario).select(*PLANNER_IN_KEYS).unsqueeze(0)
-        plan = self.planner.plan(scene.to(self.device))[0]  # in inference mode
-        return plan.to("cpu", torch.float64).numpy()
+        return build_scene(self.recorder, scenario).select(*PLANNER_IN_KEYS)
+
+    def plan_scenes(self, scenes: list) -> list[np.ndarray]:
+        """Plans [15, 4] (float64, ego frame) for scenes of several scenarios, in one batch."""
+        import torch
+
+        batch = torch.stack(scenes).to(self.device)
+        plans = self.planner.plan(batch)  # in inference mode
+        return list(plans.to("cpu", torch.float64).numpy())
+
+    def fork(self) -> PlannerDriver:
+        """Another driver of the same planner (shared weights, its own tracker and scene history):
+        one per scenario when several are driven side by side (``run_lockstep``)."""
+        from caps_rl.sim.scene import SceneRecorder
+
+        other = copy.copy(self)
+        other.recorder = SceneRecorder()
+        other.tracker, other.plan_world, other._step = None, None, 0
+        return other
 
 
 def _checkpoint_driver(checkpoint: str | None = None, **kw: Any) -> Driver:

@@ -246,3 +246,52 @@ def test_planner_checkpoint_drives_closed_loop(tmp_path):
     row = cl.evaluate_spec(_first("stalled_vehicle"), "checkpoint", {"checkpoint": str(path)})
     assert row["status"] == "ok", row.get("traceback")
     assert row["policy"] == "checkpoint" and row["steps"] > 0
+
+
+DISCRETE = (
+    "status",
+    "success",
+    "completed",
+    "timeout",
+    "vehicle_collisions",
+    "static_collisions",
+    "offroad",
+    "steps",
+)
+
+
+def test_lockstep_batches_the_planner_and_keeps_every_outcome(tmp_path):
+    """Several scenarios in lock-step (one batched planner call per replan) give the outcomes of
+    running them one by one; only the last float bits of the continuous figures may move (the
+    batched matrix products sum in another order), and a batch that runs twice repeats exactly."""
+    from caps_rl.data.synthetic import tiny_planner_config
+    from caps_rl.models.planner import Planner
+    from caps_rl.sim.scenarios import ScenarioSpec
+    from caps_rl.train.stage2 import planner_entries, save_checkpoint
+
+    planner = Planner(tiny_planner_config()).eval()
+    path = save_checkpoint(tmp_path / "planner.pt", planner_entries(planner))
+    specs = [ScenarioSpec(f, 1_000_000) for f in ("cruise", "stalled_vehicle", "merge")]
+    kw = {"checkpoint": str(path)}
+    one_by_one = cl.run_suite(specs, "checkpoint", workers=0, progress=False, driver_kwargs=kw)
+    together = cl.run_suite(
+        specs, "checkpoint", workers=0, progress=False, driver_kwargs=kw, batch=3
+    )
+    again = cl.run_suite(specs, "checkpoint", workers=0, progress=False, driver_kwargs=kw, batch=3)
+    assert together == again
+    for a, b in zip(one_by_one, together, strict=True):
+        assert a["status"] == "ok", a.get("traceback")
+        assert {k: a[k] for k in DISCRETE} == {k: b[k] for k in DISCRETE}
+        for k in ("ds", "rc", "efficiency"):
+            assert b[k] == pytest.approx(a[k], rel=1e-5, abs=1e-6), k
+
+
+def test_batch_runs_rule_based_drivers_one_by_one_and_checks_its_value():
+    specs = [FakeSpec(seed=s) for s in range(3)]
+    kw = {"scenario_factory": StraightScenario}
+    rows = cl.run_suite(specs, "constant_velocity", workers=0, progress=False, **kw)
+    assert (
+        cl.run_suite(specs, "constant_velocity", workers=0, progress=False, batch=2, **kw) == rows
+    )
+    with pytest.raises(ValueError, match="batch must be an int >= 1"):
+        cl.run_suite(specs, "constant_velocity", workers=0, progress=False, batch=0, **kw)
