@@ -166,6 +166,7 @@ class EvalConfig:
         None  # first n bench220 scenarios round-robin over families (null: all 220)
     )
     workers: int = 2
+    batch: int = 1  # scenarios a worker drives in lock-step, the planner planning them together
     videos: int = 2  # failed episodes recorded as videos per evaluation (0: none)
 
 
@@ -312,6 +313,7 @@ def validate(cfg: TrainConfig) -> None:
     c = cfg.collect
     _number("collect.workers", c.workers, 0, integer=True)
     _number("collect.envs_per_worker", c.envs_per_worker, 1, integer=True)
+    _number("eval.batch", cfg.eval.batch, 1, integer=True)
     _choice("collect.backend", c.backend, BACKENDS)
     if c.backend == "ray" and c.workers < 1:
         raise ConfigError("collect.workers", "collect.backend=ray needs collect.workers >= 1")

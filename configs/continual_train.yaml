@@ -87,6 +87,7 @@ eval:
   final: false        # bench220 once at the end
   final_limit: null   # cut bench220 to n scenarios (round-robin over families); null = all 220
   workers: 2
+  batch: 1            # scenarios a worker drives in lock-step (the planner plans them in one batch)
   videos: 1
 
 logger:

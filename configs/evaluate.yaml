@@ -16,6 +16,7 @@ limit: null               # first n scenarios after the family filter
 seed: null                # train_mix only (default 0)
 episodes: null            # train_mix only (default 200)
 workers: 2
+batch: 1            # scenarios a worker drives in lock-step (policy=checkpoint plans them in one batch)
 output: null              # results JSON (atomic write); null = table only
 progress: true
 video: false              # GIFs of failed scenarios in video_dir (default <output>_videos/)

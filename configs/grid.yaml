@@ -12,6 +12,7 @@ perception: privileged
 final_suites: [bench220]   # [val] for the CAPS settings sweep: choices are made on val only
 final_limit: null
 eval_workers: 2
+eval_batch: 8             # scenarios a worker drives in lock-step (one batched planner call)
 results_dir: results
 runs_dir: runs/benchmark
 docs: docs/results.md

@@ -27,6 +27,7 @@ class EvalConfig:
     seed: int | None = None  # train_mix only: the seed of the drawn mix (default 0)
     episodes: int | None = None  # train_mix only: number of episodes drawn (default 200)
     workers: int = 2  # worker processes (<= 1: run in this process)
+    batch: int = 1  # scenarios a worker drives in lock-step (a learned planner plans them together)
     output: str | None = None  # JSON results path (written atomically); None: print only
     progress: bool = True  # tqdm bar
     video: bool = False  # save a GIF per failed scenario next to the output (needs rendering)
@@ -118,6 +119,8 @@ def validate(cfg) -> None:
                 )
     if cfg.workers < 0:
         raise ValueError(f"workers must be >= 0, got {cfg.workers}")
+    if cfg.batch < 1:
+        raise ValueError(f"batch must be >= 1, got {cfg.batch}")
     if cfg.output is not None:
         if cfg.output == "" or os.path.isdir(cfg.output):
             raise ValueError(f"output={cfg.output!r} must be a file path (e.g. results.json)")

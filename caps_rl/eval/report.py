@@ -146,6 +146,7 @@ def evaluate(cfg, print_fn=print) -> dict:
         progress=cfg.progress,
         driver_kwargs=driver_kwargs,
         video_dir=video_dir,
+        batch=cfg.batch,
     )
     wall = time.perf_counter() - t0
     result = aggregate(rows, family_order=FAMILIES)

@@ -47,6 +47,7 @@ class GridConfig:
     final_suites: list[str] = field(default_factory=lambda: ["bench220"])
     final_limit: int | None = None  # cut each final suite to n scenarios (smoke runs only)
     eval_workers: int = 2
+    eval_batch: int = 8  # scenarios a worker drives in lock-step in the final evaluations
     results_dir: str = "results"
     runs_dir: str = "runs/benchmark"
     docs: str = "docs/results.md"
@@ -112,6 +113,8 @@ def to_grid_config(cfg: Any) -> GridConfig:
         raise ConfigError("final_limit", f"must be null or >= 1, got {cfg.final_limit}")
     if cfg.eval_workers < 0:
         raise ConfigError("eval_workers", f"must be >= 0, got {cfg.eval_workers}")
+    if cfg.eval_batch < 1:
+        raise ConfigError("eval_batch", f"must be >= 1, got {cfg.eval_batch}")
     return cfg
 
 
@@ -197,6 +200,7 @@ def final_eval(
     limit: int | None,
     workers: int,
     *,
+    batch: int = 1,
     checkpoint=None,
     cache: Path | None = None,
 ) -> dict:
@@ -214,7 +218,9 @@ def final_eval(
     specs = eval_specs(suite, limit)
     kwargs = {"checkpoint": str(checkpoint)} if checkpoint is not None else {}
     t0 = time.perf_counter()
-    rows = run_suite(specs, policy, workers=workers, progress=False, driver_kwargs=kwargs)
+    rows = run_suite(
+        specs, policy, workers=workers, progress=False, driver_kwargs=kwargs, batch=batch
+    )
     result = aggregate(rows, family_order=FAMILIES)
     result["scenarios"] = rows
     result["suite"], result["limit"] = suite, limit
@@ -271,6 +277,7 @@ def run_cell(grid: GridConfig, variant: str, seed: int, print_fn=print) -> dict:
                 s,
                 grid.final_limit,
                 grid.eval_workers,
+                batch=grid.eval_batch,
                 checkpoint=planner,
                 cache=Path(cfg.run_dir) / "eval" / f"grid_final_{s}.json",
             )

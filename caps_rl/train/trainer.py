@@ -806,6 +806,7 @@ class ContinualTrainer:
             workers=cfg.eval.workers,
             progress=cfg.progress,
             driver_kwargs={"checkpoint": ckpt},
+            batch=cfg.eval.batch,
         )
         result = aggregate(rows, family_order=FAMILIES)
         result["wall_time_s"] = time.perf_counter() - t0
