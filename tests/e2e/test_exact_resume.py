@@ -3,10 +3,10 @@
 Every run here is the default `scripts/continual_train.py` run (3 rounds, 2 collection workers,
 quick eval), with W&B disabled (the logger draws nothing the training reads) and no progress bars.
 A run is killed with SIGKILL (the whole process group: trainer, collector workers, eval workers)
-at a point of round 1, and the same command is run again. What must be equal to the uninterrupted
-run: every stored sample in every slot (all keys, cluster ids included), every round's planner and
-stage I weights, the optimiser states, the counters, the per-round history (wall-clock fields
-aside) and every eval row.
+at points of round 1, and the same command is run again after each kill. What must be equal to the
+uninterrupted run: every stored sample in every slot (all keys, cluster ids included), every
+round's planner and stage I weights, the optimiser states, the counters, the per-round history
+(wall-clock fields aside) and every eval row.
 """
 
 from __future__ import annotations
@@ -90,11 +90,22 @@ def test_two_uninterrupted_runs_are_identical_with_one_or_two_workers(reference,
     assert not diff, diff[:20]
 
 
-@pytest.mark.parametrize("at", ["collect", "stage2", "after_checkpoint"])
-def test_killed_and_resumed_run_equals_the_uninterrupted_one(reference, tmp_path, at):
+def test_a_run_killed_in_collection_in_stage2_and_after_a_checkpoint_equals_the_uninterrupted_one(
+    reference, tmp_path
+):
+    """One run dir, killed three times (SIGKILL of the whole process group) and resumed by the same
+    command each time: a few seconds into round 1's collection, at the start of the redone round 1's
+    stage II, and just after round 1's checkpoint is committed; the last resume runs to the end.
+    Every kill point is a resume from another state (round 0's checkpoint with a live buffer half
+    filled by round 1 / with all of round 1's samples / round 1's checkpoint), and the end must
+    equal the uninterrupted run in every field. (Chained in one run dir: three separate runs would
+    cost twice the time of the suite's longest test for the same evidence.)"""
     run_dir = tmp_path / "run"
-    run_and_kill(run_dir, at)
+    for at in ("collect", "stage2", "after_checkpoint"):
+        seen = "".join(run_and_kill(run_dir, at))
+        if at != "collect":
+            assert "resuming" in seen and "after round 0" in seen, seen[-2000:]
     res = run_to_end(run_dir)
-    assert "resuming" in res.stdout
+    assert "resuming" in res.stdout and "after round 1" in res.stdout
     diff = differences(reference, fingerprint(run_dir))
     assert not diff, diff[:20]
