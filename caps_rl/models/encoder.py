@@ -15,6 +15,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import torch
+import torch.nn.functional as F
 from tensordict import TensorDictBase
 from torch import Tensor, nn
 
@@ -117,15 +118,48 @@ def masked_max(x: Tensor, mask: Tensor) -> Tensor:
     return torch.where(mask.any(dim=-1, keepdim=True), pooled, torch.zeros_like(pooled))
 
 
+def _max_over_points(x: Tensor) -> Tensor:
+    """``x.amax(dim=-2)`` by pairwise ``maximum`` of halves: on CPU the strided reduction over
+    20 points of 16 to 64 channels costs about 4x these five elementwise passes (measured)."""
+    while x.shape[-2] > 1:
+        half = x.shape[-2] // 2
+        top = torch.maximum(x[..., :half, :], x[..., half : 2 * half, :])
+        x = torch.cat([top, x[..., 2 * half :, :]], dim=-2) if x.shape[-2] % 2 else top
+    return x.squeeze(-2)
+
+
+class _PointMax(torch.autograd.Function):
+    """Max-pool over points (dim -2) whose backward routes the gradient to the maxima.
+
+    ``amax``'s backward splits the gradient evenly over ties; this one gives every tied point the
+    whole gradient. The two agree wherever it matters: ties below a positive maximum do not
+    exist; ties at 0 (padding, or a channel that ReLU zeroed everywhere) reach no parameter,
+    because the mask or ReLU's zero slope stops them. Backward: one compare and one multiply,
+    against amax's compare, count, divide and multiply.
+    """
+
+    @staticmethod
+    def forward(ctx, x: Tensor) -> Tensor:
+        out = _max_over_points(x)
+        ctx.save_for_backward(x, out)
+        return out
+
+    @staticmethod
+    def backward(ctx, grad: Tensor) -> Tensor:
+        x, out = ctx.saved_tensors
+        return (x == out.unsqueeze(-2)) * grad.unsqueeze(-2)
+
+
 def masked_max_nonneg(x: Tensor, mask: Tensor) -> Tensor:
     """``masked_max`` for finite ``x >= 0`` (after a ReLU): zeroing the padding is then exact.
 
-    Multiplying by the mask and ``amax`` is about 10x faster than ``masked_fill`` and
-    ``max(...).values`` on CPU. The gradient is the same: ``amax`` splits it over ties, but ties
-    below a positive maximum do not exist, and a tie at 0 passes only through ReLU's zero slope
-    or the mask.
+    Multiplying by the mask and a max-pool (``_PointMax``) is about 10x faster than
+    ``masked_fill`` and ``max(...).values`` on CPU, with the same gradient (see ``_PointMax``).
     """
-    return (x * mask.unsqueeze(-1)).amax(dim=-2)
+    x = x * mask.unsqueeze(-1)
+    if torch.is_grad_enabled() and x.requires_grad:
+        return _PointMax.apply(x)
+    return _max_over_points(x)
 
 
 def wrap_angle(a: Tensor) -> Tensor:
@@ -286,7 +320,14 @@ class VectorNetEncoder(nn.Module):
         )
         return feats, mask
 
-    def _agent_points(self, td: TensorDictBase) -> tuple[Tensor, Tensor, Tensor]:
+    def _agent_points(
+        self, td: TensorDictBase, pack: bool = False
+    ) -> tuple[Tensor, Tensor, Tensor, Tensor | None]:
+        """Agent point features ``[B, N, P, F]``, point mask, agent validity ``[B, N]``, index.
+
+        pack: features only of the agents valid in their own sample, ``[n_valid, P, F]``, with
+        ``index`` their flat slots in ``[B, N']`` (see ``_pack``); else index is None.
+        """
         cfg = self.cfg
         past = _require(td, "agents_past", (None, None, AGENT_FEATURES))
         n_agents, n_past = past.shape[-3], past.shape[-2]
@@ -299,6 +340,10 @@ class VectorNetEncoder(nn.Module):
             feats = torch.cat([feats, fut], dim=-2)
             mask = torch.cat([mask, fut_mask & present.unsqueeze(-1)], dim=-1)
             time = torch.cat([time, _time_features(fut.shape[-2], True, past)], dim=0)
+        valid = present & mask.any(dim=-1)
+        index = None
+        if pack:
+            valid, index, (feats, mask) = _pack(valid, feats, mask)
         feats = torch.where(mask.unsqueeze(-1), feats, torch.zeros_like(feats))
         xy = feats[..., :2]
         scale = feats.new_ones(AGENT_FEATURES)
@@ -309,12 +354,18 @@ class VectorNetEncoder(nn.Module):
             [feats / scale, _step_deltas(xy, mask) / cfg.pos_scale, time.expand(*xy.shape[:-1], 2)],
             dim=-1,
         )
-        return out, mask, present & mask.any(dim=-1)
+        return out, mask, valid, index
 
-    def _map_points(self, td: TensorDictBase) -> tuple[Tensor, Tensor]:
+    def _map_points(
+        self, td: TensorDictBase, pack: bool = False
+    ) -> tuple[Tensor, Tensor, Tensor, Tensor | None]:
+        """Polyline point features, point mask, polyline validity ``[B, M]``, index (as agents)."""
         cfg = self.cfg
         m = _require(td, "map", (None, None, MAP_FEATURES))
         mask = _require(td, "map_mask", tuple(m.shape[-3:-1])).bool()
+        valid, index = mask.any(dim=-1), None
+        if pack:
+            valid, index, (m, mask) = _pack(valid, m, mask)
         m = torch.where(mask.unsqueeze(-1), m, torch.zeros_like(m))
         xy = m[..., MAP_X : MAP_Y + 1]
         d = m[..., MAP_DX : MAP_DY + 1]
@@ -333,7 +384,7 @@ class VectorNetEncoder(nn.Module):
             ],
             dim=-1,
         )
-        return feats, mask
+        return feats, mask, valid, index
 
     def _route_points(self, td: TensorDictBase) -> tuple[Tensor, Tensor]:
         cfg = self.cfg
@@ -350,9 +401,10 @@ class VectorNetEncoder(nn.Module):
     def _tokens(self, td: TensorDictBase, drop_padding: bool) -> tuple[Tensor, Tensor]:
         """Input tokens ``[B, T, d]`` (type-embedded, normalised; padded ones zero) and ``valid``.
 
-        drop_padding: leave out the agents, polylines and points that are padded in every sample
-        of the batch. Their tokens are masked keys everywhere, so the valid tokens come out the
-        same; a single scene (collection, evaluation) has about a third fewer tokens.
+        drop_padding: leave out the agents and polylines padded in every sample of the batch (their
+        tokens are masked keys everywhere), and run the subgraphs only on the agents and polylines
+        valid in their own sample (a quarter of the map, half of the agents are padding), without
+        the points padded in all of them. Valid tokens come out the same; padded ones are zero.
         """
         if td.batch_dims != 1:
             raise ValueError(
@@ -363,20 +415,22 @@ class VectorNetEncoder(nn.Module):
         tokens = [self.ego_subgraph(ego_pts, ego_mask).unsqueeze(1)]
         types = [torch.full((1,), TOKEN_EGO, device=dev)]
         valid = [torch.ones(b, 1, dtype=torch.bool, device=dev)]
+        elements = []
         if self.agent_subgraph is not None:
-            pts, mask, present = self._agent_points(td)
-            if drop_padding:
-                pts, mask, present = _drop_padded(pts, mask, present)
-            tokens.append(self.agent_subgraph(pts, mask))
-            types.append(torch.full((pts.shape[1],), TOKEN_AGENT, device=dev))
-            valid.append(present)
+            elements.append((self._agent_points, self.agent_subgraph, TOKEN_AGENT))
         if self.map_subgraph is not None:
-            pts, mask = self._map_points(td)
-            if drop_padding:
-                pts, mask, _ = _drop_padded(pts, mask)
-            tokens.append(self.map_subgraph(pts, mask))
-            types.append(torch.full((pts.shape[1],), TOKEN_MAP, device=dev))
-            valid.append(mask.any(dim=-1))
+            elements.append((self._map_points, self.map_subgraph, TOKEN_MAP))
+        for points, subgraph, token_type in elements:
+            pts, mask, ok, index = points(td, pack=drop_padding)
+            if drop_padding:  # only the elements valid in their own sample run the subgraph
+                pts, mask = _drop_padded_points(pts, mask, point_dim=1)
+                feats = _unpack(subgraph(pts, mask), index, ok.shape)
+            else:
+                feats = subgraph(pts, mask)
+            tokens.append(feats)
+            types.append(torch.full((ok.shape[1],), token_type, device=dev))
+            valid.append(ok)
+        if self.map_subgraph is not None:
             pts, mask = self._route_points(td)
             if drop_padding:
                 pts, mask = _drop_padded_points(pts, mask, point_dim=1)
@@ -406,24 +460,31 @@ class VectorNetEncoder(nn.Module):
         pad = ~valid
         *layers, last = self.transformer.layers
         for layer in layers:
-            x = layer(x, src_key_padding_mask=pad)
-        ego = _ego_query_layer(last, x, pad)
+            x = _encoder_layer(layer, x, pad)
+        ego = _encoder_layer(last, x, pad, ego_only=True)
         norm = self.transformer.norm
         return (ego if norm is None else norm(ego))[:, 0]
 
 
-def _drop_padded(
-    pts: Tensor, mask: Tensor, present: Tensor | None = None
-) -> tuple[Tensor, Tensor, Tensor | None]:
-    """Polylines ``pts [B, E, P, F]`` / ``mask [B, E, P]`` without the elements (dim 1) and points
-    (dim 2) that are padded in every sample; ``present [B, E]`` follows the elements."""
-    keep = mask.any(dim=-1).any(dim=0).nonzero().squeeze(-1)
-    if keep.numel() < mask.shape[1]:
-        pts, mask = pts.index_select(1, keep), mask.index_select(1, keep)
-        present = None if present is None else present.index_select(1, keep)
-    if mask.shape[1]:
-        pts, mask = _drop_padded_points(pts, mask, point_dim=2)
-    return pts, mask, present
+def _pack(valid: Tensor, *tensors: Tensor) -> tuple[Tensor, Tensor, list[Tensor]]:
+    """The elements (dim 1) of ``valid [B, E]`` that are valid in their own sample, packed.
+
+    Elements padded in every sample are dropped from the token axis first: returns the validity
+    ``[B, E']`` over the kept elements, the flat index ``[n]`` of the valid ones in ``[B * E']``
+    and each of ``tensors [B, E, ...]`` cut to ``[n, ...]``.
+    """
+    keep = valid.any(dim=0).nonzero().squeeze(-1)
+    if keep.numel() < valid.shape[1]:
+        valid = valid.index_select(1, keep)
+        tensors = tuple(t.index_select(1, keep) for t in tensors)
+    index = valid.flatten().nonzero().squeeze(-1)
+    return valid, index, [t.flatten(0, 1).index_select(0, index) for t in tensors]
+
+
+def _unpack(feats: Tensor, index: Tensor, shape: torch.Size) -> Tensor:
+    """Packed ``feats [n, d]`` back into token slots ``[*shape, d]`` (``_pack``'s index); 0 elsewhere."""
+    out = feats.new_zeros(shape.numel(), feats.shape[-1])
+    return out.index_copy(0, index, feats).view(*shape, feats.shape[-1])
 
 
 def _drop_padded_points(pts: Tensor, mask: Tensor, point_dim: int) -> tuple[Tensor, Tensor]:
@@ -438,13 +499,69 @@ def _drop_padded_points(pts: Tensor, mask: Tensor, point_dim: int) -> tuple[Tens
     return pts.index_select(point_dim, keep), mask.index_select(point_dim, keep)
 
 
-def _ego_query_layer(layer: nn.TransformerEncoderLayer, x: Tensor, pad: Tensor) -> Tensor:
-    """A pre-norm encoder layer's output for token 0 only (``[B, 1, d]``): ego queries, all keys."""
+class _Attention(torch.autograd.Function):
+    """``softmax(q k^T + bias) v`` for ``q [BH, Tq, dh]`` (pre-scaled), ``k, v [BH, Tk, dh]``.
+
+    Every product is taken in the orientation whose output is token-wide, not head-wide: with
+    heads of 8 channels, MKL's batched ``[66, 66] @ [66, 8]`` costs about 4x ``[8, 66] @ [66, 66]``
+    (measured), and autograd's own backward of the plain expression has three such products.
+    """
+
+    @staticmethod
+    def forward(ctx, q: Tensor, k: Tensor, v: Tensor, bias: Tensor) -> Tensor:
+        attn = torch.baddbmm(bias, q, k.transpose(1, 2)).softmax(dim=-1)  # [BH, Tq, Tk]
+        ctx.save_for_backward(q, k, v, attn)
+        return torch.bmm(v.transpose(1, 2), attn.transpose(1, 2)).transpose(1, 2)
+
+    @staticmethod
+    def backward(ctx, grad: Tensor):
+        q, k, v, attn = ctx.saved_tensors
+        grad_v = torch.bmm(grad.transpose(1, 2), attn).transpose(1, 2)
+        grad_attn = torch.bmm(grad, v.transpose(1, 2))
+        grad_s = torch._softmax_backward_data(grad_attn, attn, -1, attn.dtype)
+        grad_q = torch.bmm(k.transpose(1, 2), grad_s.transpose(1, 2)).transpose(1, 2)
+        grad_k = torch.bmm(q.transpose(1, 2), grad_s).transpose(1, 2)
+        return grad_q, grad_k, grad_v, None
+
+
+def _attention(mha: nn.MultiheadAttention, query: Tensor, source: Tensor, pad: Tensor) -> Tensor:
+    """``mha(query, source, source, key_padding_mask=pad)[0]`` in explicit products (``_Attention``).
+
+    With 50 to 70 tokens and heads of 8 to 32 channels, CPU SDPA's flash kernel costs more than
+    these (measured, forward + backward); the weights and the function are the module's. Every
+    query must see at least one valid key (the ego token always is one).
+    """
+    d, heads = mha.embed_dim, mha.num_heads
+    w, bias = mha.in_proj_weight, mha.in_proj_bias
+    q = F.linear(query, w[:d], bias[:d])
+    k, v = F.linear(source, w[d:], bias[d:]).chunk(2, dim=-1)
+    b, tq, tk = query.shape[0], query.shape[1], source.shape[1]
+    q = q.view(b, tq, heads, -1).transpose(1, 2)
+    q = (q * q.shape[-1] ** -0.5).flatten(0, 1)  # [B * H, Tq, dh]
+    k = k.view(b, tk, heads, -1).transpose(1, 2).flatten(0, 1)
+    v = v.view(b, tk, heads, -1).transpose(1, 2).flatten(0, 1)
+    key_bias = torch.zeros(pad.shape, dtype=q.dtype, device=q.device).masked_fill_(pad, -torch.inf)
+    key_bias = key_bias.repeat_interleave(heads, dim=0).unsqueeze(1)  # [B * H, 1, Tk]
+    if mha.training and mha.dropout > 0:  # dropout on the weights: autograd's plain expression
+        attn = torch.baddbmm(key_bias, q, k.transpose(1, 2)).softmax(dim=-1)
+        out = torch.bmm(F.dropout(attn, mha.dropout), v)
+    else:
+        out = _Attention.apply(q, k, v, key_bias)
+    return mha.out_proj(out.reshape(b, heads, tq, -1).transpose(1, 2).reshape(b, tq, d))
+
+
+def _encoder_layer(
+    layer: nn.TransformerEncoderLayer, x: Tensor, pad: Tensor, ego_only: bool = False
+) -> Tensor:
+    """A pre-norm encoder layer (``layer(x, src_key_padding_mask=pad)``) through ``_attention``.
+
+    ego_only: the output of token 0 alone (``[B, 1, d]``): ego queries, all keys.
+    """
     h = layer.norm1(x)
-    attn = layer.self_attn(h[:, :1], h, h, key_padding_mask=pad, need_weights=False)[0]
-    ego = x[:, :1] + layer.dropout1(attn)
-    ff = layer.linear2(layer.dropout(layer.activation(layer.linear1(layer.norm2(ego)))))
-    return ego + layer.dropout2(ff)
+    query = h[:, :1] if ego_only else h
+    x = (x[:, :1] if ego_only else x) + layer.dropout1(_attention(layer.self_attn, query, h, pad))
+    ff = layer.linear2(layer.dropout(layer.activation(layer.linear1(layer.norm2(x)))))
+    return x + layer.dropout2(ff)
 
 
 __all__ = [
