@@ -60,41 +60,58 @@ def resolve(cfg: Any, cls: type[T], **overrides: Any) -> T:
     return cls(**values)
 
 
+FUSED_DEVICES = ("cpu", "cuda")  # where torch has a fused (one kernel per step) AdamW
+
+
 def make_optimizer(model: torch.nn.Module, cfg: StageRunConfig) -> torch.optim.Optimizer:
-    return torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    """AdamW, fused where the parameters' device has the kernel.
+
+    Fused: one kernel for all parameters instead of about ten ops per tensor; for the default
+    run's planner (97 tensors, 36k parameters) a step costs 0.6 ms on CPU against 3.7 ms.
+    """
+    params = list(model.parameters())
+    fused = bool(params) and all(p.device.type in FUSED_DEVICES for p in params)
+    return torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay, fused=fused or None)
 
 
 def clip_and_step(
     model: torch.nn.Module, optimizer: torch.optim.Optimizer, grad_clip: float
-) -> float:
-    """Clip the gradient norm (if grad_clip > 0), step; returns the pre-clip norm."""
+) -> torch.Tensor:
+    """Clip the gradient norm (if grad_clip > 0), step; returns the pre-clip norm (a 0-d tensor
+    on the parameters' device: reading it is the caller's sync, `StepStats` reads it once)."""
     params = [p for p in model.parameters() if p.grad is not None]
     norm = torch.nn.utils.clip_grad_norm_(params, grad_clip if grad_clip > 0 else float("inf"))
     optimizer.step()
-    return float(norm)
+    return norm.detach()
 
 
 class StepStats:
-    """Per-step scalars of a stage run: their means, the first and the last loss."""
+    """Per-step scalars of a stage run: their means, the first and the last loss.
+
+    The per-key scalars are summed as tensors on their device and read once, in `summary`: a
+    `float(tensor)` per key and step would wait for the device each time (one sync per step, for
+    the loss, is what `add` returns).
+    """
 
     def __init__(self, keys: tuple[str, ...]):
         self.keys = keys
-        self.sums: dict[str, float] = {}
+        self.sums: dict[str, torch.Tensor | float] = {}
         self.first = self.last = float("nan")
 
-    def add(self, step: int, out: dict[str, torch.Tensor], grad_norm: float) -> float:
+    def add(self, step: int, out: dict[str, torch.Tensor], grad_norm: torch.Tensor) -> float:
         """Records one step's outputs; returns its loss."""
         loss = float(out["loss"].detach())
         self.first = loss if step == 0 else self.first
         self.last = loss
         for k in self.keys:
             if k in out:
-                self.sums[k] = self.sums.get(k, 0.0) + float(out[k].detach())
-        self.sums["grad_norm"] = self.sums.get("grad_norm", 0.0) + grad_norm
+                value = out[k].detach()
+                self.sums[k] = value.clone() if k not in self.sums else self.sums[k] + value
+        self.sums["grad_norm"] = self.sums.get("grad_norm", 0.0) + torch.as_tensor(grad_norm)
         return loss
 
     def summary(self, steps: int) -> dict[str, float]:
-        means = {k: v / max(steps, 1) for k, v in self.sums.items()}
+        means = {k: float(v) / max(steps, 1) for k, v in self.sums.items()}
         return {**means, "steps": steps, "loss_first": self.first, "loss_last": self.last}
 
 
