@@ -361,9 +361,21 @@ class TNTDecoder(nn.Module):
 
     # heads ----------------------------------------------------------------------------------
     def target_scores(self, ctx: Tensor, cands: Candidates) -> tuple[Tensor, Tensor]:
-        """Masked logits ``[B, C]`` and offsets ``[B, C, 2]`` in metres."""
-        hidden = self.cand_embed(cands.feats) + self.ctx_to_target(ctx).unsqueeze(1)
-        out = self.target_out(hidden)
+        """Masked logits ``[B, C]`` and offsets ``[B, C, 2]`` in metres.
+
+        The head runs on the valid candidates only (about half of them: padded lane points, points
+        behind or out of reach); a masked candidate gets logit ``NEG_INF`` and offset 0. Nothing
+        reads a masked candidate's offset: its target loss terms are zeroed, and selection always
+        has a valid candidate in the top M (the stop point, or all valid ones when fewer than M).
+        """
+        b, c = cands.mask.shape
+        index = cands.mask.flatten().nonzero().squeeze(-1)  # valid candidates of [B * C]
+        feats = cands.feats.flatten(0, 1).index_select(0, index)
+        ctx_rows = self.ctx_to_target(ctx).index_select(
+            0, torch.div(index, c, rounding_mode="floor")
+        )
+        valid_out = self.target_out(self.cand_embed(feats) + ctx_rows)  # [n, 3]
+        out = valid_out.new_zeros(b * c, 3).index_copy(0, index, valid_out).view(b, c, 3)
         logits = out[..., 0].masked_fill(~cands.mask, NEG_INF)
         return logits, out[..., 1:] * self.cfg.pos_scale
 

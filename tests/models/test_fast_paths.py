@@ -2,7 +2,8 @@
 
 `encode_ego` (packed subgraphs, explicit attention, `_PointMax`) against the encoder's full
 forward through `nn.TransformerEncoder` (SDPA, every padded slot present); `_attention` against
-`nn.MultiheadAttention`; `_PointMax` against `amax`; the fused optimiser against the plain one.
+`nn.MultiheadAttention`; `_PointMax` against `amax`; the packed target head against the dense one; the fused optimiser
+against the plain one.
 """
 
 from __future__ import annotations
@@ -10,6 +11,7 @@ from __future__ import annotations
 import pytest
 import torch
 
+from caps_rl.models.decoder import NEG_INF, DecoderConfig, TNTDecoder, build_candidates
 from caps_rl.models.encoder import (
     EncoderConfig,
     VectorNetEncoder,
@@ -22,9 +24,10 @@ from caps_rl.train.common import StageRunConfig, make_optimizer
 TOL = 1e-5
 
 
-def _grads(module: torch.nn.Module, loss: torch.Tensor) -> dict[str, torch.Tensor]:
-    names = [n for n, p in module.named_parameters() if p.requires_grad]
-    params = [p for _, p in module.named_parameters() if p.requires_grad]
+def _grads(module: torch.nn.Module, loss: torch.Tensor, **extra) -> dict[str, torch.Tensor]:
+    """Gradients of `loss` by parameter name (and by the names of `extra` input tensors)."""
+    named = [(n, p) for n, p in module.named_parameters() if p.requires_grad] + list(extra.items())
+    names, params = [n for n, _ in named], [p for _, p in named]
     grads = torch.autograd.grad(loss, params, allow_unused=True)
     return {n: g for n, g in zip(names, grads, strict=True) if g is not None}
 
@@ -108,3 +111,41 @@ def test_fused_optimiser_trains_like_the_plain_one(make_scene):
         loss_a, loss_b = a(td)["loss"], b(td)["loss"]
     torch.testing.assert_close(loss_a, loss_b, atol=0, rtol=1e-3)  # float noise through Adam
     assert loss_a < first  # and it trained
+
+
+def _dense_target_scores(dec):
+    """The target head on every candidate (the code before packing), as the reference."""
+
+    def target_scores(ctx, cands):
+        hidden = dec.cand_embed(cands.feats) + dec.ctx_to_target(ctx).unsqueeze(1)
+        out = dec.target_out(hidden)
+        logits = out[..., 0].masked_fill(~cands.mask, NEG_INF)
+        return logits, out[..., 1:] * dec.cfg.pos_scale
+
+    return target_scores
+
+
+def test_packed_target_head_matches_the_dense_one(make_scene):
+    torch.manual_seed(0)
+    dec = TNTDecoder(32, DecoderConfig(hidden=32, target_hidden=32, n_top_targets=6))
+    td = make_scene(10, seed=4)
+    ctx = torch.randn(10, 32, requires_grad=True)
+    gt, gt_mask = td.get("ego_future"), td.get("ego_future_mask")
+    cands = build_candidates(td, dec.cfg)
+    assert 0 < int(cands.mask.sum()) < cands.mask.numel()  # some candidates are masked
+    logits, offsets = dec.target_scores(ctx, cands)
+    ref_logits, ref_offsets = _dense_target_scores(dec)(ctx, cands)
+    torch.testing.assert_close(logits, ref_logits, atol=TOL, rtol=0)
+    valid = cands.mask.unsqueeze(-1).expand_as(offsets)
+    torch.testing.assert_close(offsets[valid], ref_offsets[valid], atol=TOL, rtol=0)
+    fast = dec.loss(ctx, td, gt, gt_mask)
+    g_fast = _grads(dec, fast["total"].sum(), ctx=ctx)
+    plan_fast = dec.decode(ctx, td).plan
+    dec.target_scores = _dense_target_scores(dec)  # the reference head on this instance
+    ref = dec.loss(ctx, td, gt, gt_mask)
+    g_ref = _grads(dec, ref["total"].sum(), ctx=ctx)
+    for key in ref:
+        torch.testing.assert_close(fast[key], ref[key], atol=TOL, rtol=0, msg=key)
+    for name in g_ref:
+        torch.testing.assert_close(g_fast[name], g_ref[name], atol=TOL, rtol=1e-4, msg=name)
+    torch.testing.assert_close(plan_fast, dec.decode(ctx, td).plan, atol=TOL, rtol=0)
