@@ -8,7 +8,8 @@ whatever else the libraries print):
 
   stage2: `run_stage2` for `steps` x `batch_size` draws of the buffer's own sampler (seeded);
   stage1: `run_stage1` for `steps` uniform draws, then `relabel` of the whole buffer;
-  each on a model freshly built from `seed`, after an untimed warm-up run on a throwaway copy,
+  each on a model freshly built from `seed`, after an untimed warm-up run (and relabel) on a
+  throwaway copy (first calls import modules and size allocations: not what a round costs),
   timed on process CPU time and wall; then the loss of the trained model on a fixed held-out
   set of `eval_samples` buffer samples (the same set for both trees), in eval mode.
 """
@@ -92,7 +93,10 @@ def measure(spec: dict) -> dict:
                 return run_stage2(model, None, rb, {**run, "steps": steps})
             return run_stage1(model, rb, {**run, "steps": steps, "relabel": False})
 
-        train(_build(stage, spec).to(device), WARMUP_STEPS)
+        warm = _build(stage, spec).to(device)
+        train(warm, WARMUP_STEPS)
+        if stage == "stage1":  # its first call imports the clustering modules (seconds)
+            relabel(warm, rb, batch_size=int(spec["relabel_batch_size"]))
         model = _build(stage, spec).to(device)
         start = sum(float(p.double().sum()) for p in model.parameters())
         stats, wall, cpu = _clocked(lambda model=model, train=train: train(model, steps))
