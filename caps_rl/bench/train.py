@@ -14,7 +14,9 @@ draws and the initial weights are the same (the workers report a checksum of the
 weights). The processes alternate old / new, `repeats` times, the order rotating per repeat, and
 the figures are medians of samples per second on process CPU time (robust to a shared machine)
 and on wall time. The loss after the same number of samples is the trained model's loss on the
-same held-out `eval_samples` buffer samples, old and new.
+same held-out `eval_samples` buffer samples, old and new. `new_batch_size` / `new_lr` give the
+new tree other settings (larger batches, the same number of samples): whether they train as well
+per sample is that loss.
 """
 
 from __future__ import annotations
@@ -57,6 +59,8 @@ DEFAULTS = {
     "device": "cpu",
     "seed": 0,
     "eval_samples": 512,
+    "new_batch_size": 0,  # new tree only (0: batch_size): larger batches, the same samples
+    "new_lr": 0.0,  # new tree only (0: lr)
     "base": "",  # an existing checkout of today's code; empty: export base_commit
     "base_commit": BASE_COMMIT,
     "output": "",
@@ -73,7 +77,27 @@ def parse_args(argv: list[str]) -> dict:
         if bad or not names:
             raise SystemExit(f"{key}={cfg[key]!r}; valid: a comma list of {', '.join(valid)}")
         cfg[key] = names
+    new_batch = int(cfg["new_batch_size"]) or int(cfg["batch_size"])
+    samples = int(cfg["steps"]) * int(cfg["batch_size"])
+    if new_batch < 1 or samples % new_batch:
+        raise SystemExit(
+            f"new_batch_size={new_batch} must divide steps x batch_size = {samples} samples"
+        )
     return cfg
+
+
+def tree_settings(cfg: dict, tree: str) -> dict:
+    """steps, batch_size and lr of a tree: the new tree may train larger batches on as many samples."""
+    batch, lr = int(cfg["batch_size"]), float(cfg["lr"])
+    if tree == "new":
+        new_batch = int(cfg["new_batch_size"]) or batch
+        samples = int(cfg["steps"]) * batch
+        return {
+            "steps": samples // new_batch,
+            "batch_size": new_batch,
+            "lr": float(cfg["new_lr"]) or lr,
+        }
+    return {"steps": int(cfg["steps"]), "batch_size": batch, "lr": lr}
 
 
 def model_spec(name: str) -> dict:
@@ -158,7 +182,7 @@ def run(cfg: dict) -> dict:
     """Every (model, tree) worker, interleaved; figures, ratios and goal checks (JSON-ready)."""
     data = ensure_data(cfg["data"], int(cfg["episodes"]))
     trees = {"old": base_tree(cfg), "new": ROOT}
-    keys = ("steps", "batch_size", "relabel_batch_size", "lr", "threads", "device", "seed")
+    keys = ("relabel_batch_size", "threads", "device", "seed")
     common = {k: cfg[k] for k in keys} | {"eval_samples": cfg["eval_samples"], "data": str(data)}
     raw: dict[str, dict[str, list[dict]]] = {m: {t: [] for t in TREES} for m in cfg["models"]}
     for rep in range(int(cfg["repeats"])):
@@ -166,7 +190,7 @@ def run(cfg: dict) -> dict:
         for model in cfg["models"]:
             spec = {**common, "model": model_spec(model), "stages": cfg["stages"]}
             for tree in order:
-                res = run_worker(trees[tree], spec)
+                res = run_worker(trees[tree], {**spec, **tree_settings(cfg, tree)})
                 raw[model][tree].append(res)
                 print(f"  rep {rep} {model} {tree}: done", file=sys.stderr, flush=True)
     figures: dict[str, Any] = {}
@@ -286,8 +310,14 @@ def format_table(result: dict) -> str:
         for k, g in result["goals"].items()
     ]
     cfg, machine = result["config"], result["machine"]
+    new = tree_settings(cfg, "new")
+    settings = f"{cfg['steps']} steps x batch {cfg['batch_size']} (lr {cfg['lr']})"
+    if new != tree_settings(cfg, "old"):
+        settings = (
+            f"old {settings}, new {new['steps']} steps x batch {new['batch_size']} (lr {new['lr']})"
+        )
     note = (
-        f"\n{cfg['steps']} steps x batch {cfg['batch_size']}, {cfg['repeats']} interleaved repeats "
+        f"\n{settings}, {cfg['repeats']} interleaved repeats "
         f"(median), threads {cfg['threads']}, device {cfg['device']}, cpus {machine['cpus']}, "
         f"load average {', '.join(f'{x:.1f}' for x in machine['load_average'])}"
     )
