@@ -229,7 +229,16 @@ def run(cfg: dict) -> dict:
             figures[f"{model}/{stage}"] = figs
     return {
         "config": {**cfg, "base_tree": str(trees["old"])},
-        "machine": machine_info(),
+        "machine": machine_info(  # torch_threads: this process's; the workers' own below
+            worker_torch_threads=sorted(
+                {
+                    r["torch_threads"]
+                    for by_tree in raw.values()
+                    for rs in by_tree.values()
+                    for r in rs
+                }
+            )
+        ),
         "figures": figures,
         "goals": _goals(figures),
     }
@@ -318,7 +327,8 @@ def format_table(result: dict) -> str:
         )
     note = (
         f"\n{settings}, {cfg['repeats']} interleaved repeats "
-        f"(median), threads {cfg['threads']}, device {cfg['device']}, cpus {machine['cpus']}, "
+        f"(median), worker threads {machine['worker_torch_threads']}, device {cfg['device']}, "
+        f"cpus {machine['cpus']}, "
         f"load average {', '.join(f'{x:.1f}' for x in machine['load_average'])}"
     )
     return (

@@ -47,6 +47,7 @@ def test_bench_train_old_against_new(tmp_path):
         assert figs["new"]["eval_loss"] == pytest.approx(figs["old"]["eval_loss"], rel=1e-2)
     assert "relabel_samples_per_s" in result["figures"]["run/stage1"]["new"]
     assert "run/relabel" in result["goals"]
+    assert result["machine"]["worker_torch_threads"] == [1]  # the default threads=1, per worker
     assert "| run | relabel |" in proc.stdout
 
 
