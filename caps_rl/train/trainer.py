@@ -292,6 +292,7 @@ class ContinualTrainer:
     def _build(self) -> None:
         from caps_rl.clustering import make_sampler
         from caps_rl.models.planner import Planner, PlannerConfig, Stage1Config, Stage1Model
+        from caps_rl.train.common import make_optimizer
 
         cfg = self.cfg
         if cfg.threads > 0:
@@ -304,9 +305,7 @@ class ContinualTrainer:
             encoder=replace(m.encoder, use_future=False), decoder=m.decoder
         )
         self.planner = Planner(self.planner_cfg).to(self.device)
-        self.planner_opt = torch.optim.AdamW(
-            self.planner.parameters(), lr=cfg.stage2.lr, weight_decay=cfg.stage2.weight_decay
-        )
+        self.planner_opt = make_optimizer(self.planner, cfg.stage2)  # fused AdamW where it can
         s = cfg.sampler
         self.strategy = make_sampler(
             s.name,
@@ -332,11 +331,7 @@ class ContinualTrainer:
                 vq_weight=m.vq_weight,
             )
             self.stage1_model = Stage1Model(s1).to(self.device)
-            self.stage1_opt = torch.optim.AdamW(
-                self.stage1_model.parameters(),
-                lr=cfg.stage1.lr,
-                weight_decay=cfg.stage1.weight_decay,
-            )
+            self.stage1_opt = make_optimizer(self.stage1_model, cfg.stage1)
 
     @property
     def has_stage1(self) -> bool:
