@@ -2,13 +2,14 @@
 
 Both look at the label trajectory alone (`expert_plan`, the trajectory the planner imitates), which is
 exactly what CAPS argues is not enough: two samples with the same plan but a stalled car ahead in
-one of them land in the same cluster here. scikit-learn's k-means does the work; features are in
-metres in the ego frame (no rescaling: x and y are the same unit).
+one of them land in the same cluster here. scikit-learn's k-means fits the centres; features are in
+metres in the ego frame (no rescaling: x and y are the same unit). Only the centres are kept (a
+float32 tensor [K, D]): assignment is the nearest centre, as `KMeans.predict`, and a checkpoint
+holds that tensor, not a pickled scikit-learn model (loading one must not run code).
 """
 
 from __future__ import annotations
 
-import pickle
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -57,7 +58,7 @@ class KMeansClusterer:
     num_clusters: int = 64
     seed: int = 0
     keys: tuple = (TRAJECTORY_KEY,)
-    _model: KMeans | MiniBatchKMeans | None = field(default=None, repr=False)
+    _centroids: torch.Tensor | None = field(default=None, repr=False)  # float32 [K, D]
 
     def __post_init__(self) -> None:
         if self.kind not in FEATURES:
@@ -71,7 +72,12 @@ class KMeansClusterer:
 
     @property
     def fitted(self) -> bool:
-        return self._model is not None
+        return self._centroids is not None
+
+    @property
+    def centroids(self) -> torch.Tensor | None:
+        """float32 [K, D]: the fitted centres in feature space (None before `fit`)."""
+        return self._centroids
 
     def fit(self, samples: TensorDictBase | torch.Tensor) -> KMeansClusterer:
         """Fit on a scene batch (its `expert_plan`) or on plans [B, T, 4]. Deterministic in seed."""
@@ -87,23 +93,27 @@ class KMeansClusterer:
             )
         else:
             model = KMeans(self.num_clusters, random_state=self.seed, n_init=N_INIT)
-        self._model = model.fit(features)
+        model.fit(features)
+        self._centroids = torch.as_tensor(model.cluster_centers_, dtype=torch.float32).clone()
         return self
 
     def assign(self, samples: TensorDictBase | torch.Tensor) -> torch.Tensor:
-        """int16 [B]: index of the nearest centre."""
-        if self._model is None:
+        """int16 [B]: index of the nearest centre (Euclidean; the first of equally near ones)."""
+        if self._centroids is None:
             raise RuntimeError(f"{self.kind} clusterer: call fit() before assign()")
-        labels = self._model.predict(FEATURES[self.kind](_plans(samples)))
-        return torch.as_tensor(labels, dtype=torch.int16)
+        x = torch.from_numpy(FEATURES[self.kind](_plans(samples))).double()
+        # exact distances (no matmul shortcut): the nearest centre, not a rounding artefact
+        d = torch.cdist(x, self._centroids.double(), compute_mode="donot_use_mm_for_euclid_dist")
+        labels = d.argmin(dim=1)
+        return labels.to(torch.int16)
 
-    # checkpoints: the fitted scikit-learn model as pickled bytes
+    # checkpoints: the centres as a tensor (no pickled scikit-learn model: loading runs no code)
     def state_dict(self) -> dict:
         return {
             "kind": self.kind,
             "num_clusters": self.num_clusters,
             "seed": self.seed,
-            "model": None if self._model is None else pickle.dumps(self._model),
+            "centroids": None if self._centroids is None else self._centroids.clone(),
         }
 
     def load_state_dict(self, state: dict) -> None:
@@ -112,5 +122,24 @@ class KMeansClusterer:
                 f"k-means state is {state['kind']} K={state['num_clusters']}, "
                 f"this clusterer is {self.kind} K={self.num_clusters}"
             )
+        if "centroids" not in state:
+            raise ValueError(
+                "k-means state has no 'centroids' tensor (a checkpoint of an older caps-rl that "
+                "pickled the scikit-learn model, which is not loaded: it could run code)"
+            )
+        centroids = state["centroids"]
+        if centroids is not None:
+            if (
+                not isinstance(centroids, torch.Tensor)
+                or not centroids.is_floating_point()
+                or centroids.ndim != 2
+                or centroids.shape[0] != self.num_clusters
+            ):
+                shape = list(getattr(centroids, "shape", ()))
+                raise ValueError(
+                    f"k-means centroids must be a float tensor [{self.num_clusters}, D], "
+                    f"got {type(centroids).__name__} {shape}"
+                )
+            centroids = centroids.to(torch.float32).clone()
         self.seed = state["seed"]
-        self._model = None if state["model"] is None else pickle.loads(state["model"])
+        self._centroids = centroids

@@ -45,6 +45,52 @@ def test_kmeans_recovers_separated_motions_deterministically(kind):
     assert torch.equal(restored.assign(td), km.assign(td["expert_plan"]))
 
 
+@pytest.mark.parametrize(
+    ("kind", "n", "k"), [("endpoint", 600, 16), ("anchor", 600, 16), ("endpoint", 20_500, 8)]
+)
+def test_kmeans_nearest_centroid_equals_sklearn_predict(tmp_path, kind, n, k):
+    """The stored centres assign exactly as the fitted scikit-learn model's predict (also the
+    MiniBatchKMeans of a large buffer), and survive a weights_only checkpoint round trip."""
+    from sklearn.cluster import KMeans, MiniBatchKMeans
+
+    from caps_rl.checkpoint import load_checkpoint
+    from caps_rl.clustering.kmeans import FEATURES, MINIBATCH_ABOVE, MINIBATCH_SIZE, N_INIT
+
+    g = torch.Generator().manual_seed(n + k)
+    plans = torch.cumsum(3.0 * torch.randn(n, 15, 4, generator=g), dim=1)  # overlapping clouds
+    km = KMeansClusterer(kind, num_clusters=k, seed=5).fit(plans)
+    features = FEATURES[kind](plans)
+    big = n > MINIBATCH_ABOVE
+    ref = (
+        MiniBatchKMeans(k, random_state=5, n_init=N_INIT, batch_size=MINIBATCH_SIZE)
+        if big
+        else KMeans(k, random_state=5, n_init=N_INIT)
+    ).fit(features)
+    held_out = torch.cumsum(3.0 * torch.randn(500, 15, 4, generator=g), dim=1)
+    for batch in (plans, held_out):
+        ours = km.assign(batch)
+        theirs = torch.as_tensor(ref.predict(FEATURES[kind](batch)), dtype=torch.int16)
+        assert torch.equal(ours, theirs)
+        assert ours.unique().numel() > 1
+    path = tmp_path / "kmeans.pt"
+    torch.save(km.state_dict(), path)
+    state = load_checkpoint(path, what="k-means state")  # weights_only: no pickled model inside
+    assert set(state) == {"kind", "num_clusters", "seed", "centroids"}
+    restored = KMeansClusterer(kind, num_clusters=k)
+    restored.load_state_dict(state)
+    assert torch.equal(restored.assign(held_out), km.assign(held_out))
+
+
+def test_kmeans_state_without_centroids_is_refused():
+    km = KMeansClusterer("endpoint", num_clusters=2)
+    old = {"kind": "endpoint", "num_clusters": 2, "seed": 0, "model": b"pickled sklearn"}
+    with pytest.raises(ValueError, match="no 'centroids' tensor"):
+        km.load_state_dict(old)
+    with pytest.raises(ValueError, match=r"float tensor \[2, D\]"):
+        km.load_state_dict({**old, "centroids": torch.zeros(3, 4)})
+    assert not km.fitted
+
+
 def test_kmeans_bad_input():
     with pytest.raises(ValueError, match="kind"):
         KMeansClusterer("curvature")

@@ -1,0 +1,198 @@
+"""The one place caps-rl reads checkpoint files: nothing in a file can run code, every failure is one line.
+
+A checkpoint is something people download and share, so loading one must never execute what it holds:
+
+- `load_checkpoint`: a `torch.save` file read with ``torch.load(weights_only=True)``. Only tensors,
+  numbers, strings, bytes, None, lists, tuples and dicts are rebuilt (configs as plain dicts, k-means
+  as its centroid tensor); a pickle that names any other Python object (a class, ``os.system`` ...)
+  is refused before it is built. No allow-list of extra globals is needed by any caps-rl file.
+- `load_tensordict`: a memory-mapped TensorDict folder (the trainer's round data logs, the storage of
+  a saved buffer) read with ``allow_pickle=False`` and read-only (``mode="r"``: a truncated file is an
+  error and is never grown or written to); every entry named in its ``meta.json`` must be there.
+- `reading(path, what)`: any other read (TorchRL's JSON + memmap writer and sampler dumps, a JSON
+  manifest) with its failures turned into the same error.
+
+Every failure is a `CheckpointError` (a ValueError, so the scripts' "bad input" path reports it and
+exits with status 2) whose message is one line: the file, what it should have been, what is wrong.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import re
+import zipfile
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+ZIP_MAGIC = b"PK\x03\x04"  # torch.save writes a zip archive (the default since torch 1.6)
+_GLOBAL = re.compile(r"GLOBAL ([\w.]+)")
+
+
+class CheckpointError(ValueError):
+    """A file that cannot be loaded as what it should be; the message is one line naming the file."""
+
+    def __init__(self, path: str | os.PathLike, what: str, problem: str) -> None:
+        self.path = str(path)
+        self.what = what
+        self.problem = one_line(problem)
+        super().__init__(f"{self.path} ({what}): {self.problem}")
+
+
+def one_line(text: str, limit: int = 300) -> str:
+    """``text`` as one line of at most ``limit`` characters (exception messages can span many)."""
+    text = " ".join(str(text).split())
+    return text if len(text) <= limit else text[: limit - 3] + "..."
+
+
+def describe(exc: BaseException) -> str:
+    """A short one-line account of an exception raised while reading a file."""
+    if isinstance(exc, FileNotFoundError):
+        return f"a file it needs is missing: {exc.filename or exc}"
+    if isinstance(exc, json.JSONDecodeError):
+        return f"invalid JSON ({exc.msg} at line {exc.lineno}): truncated or not written by caps-rl"
+    message = one_line(str(exc)) or "(no message)"
+    return f"{type(exc).__name__}: {message}"
+
+
+def _check_file(path: Path, what: str) -> int:
+    """The size of ``path``; CheckpointError if it is missing, not a regular file or empty."""
+    if not path.exists():
+        raise CheckpointError(path, what, "no such file")
+    if path.is_dir():
+        raise CheckpointError(path, what, "is a directory, not a file")
+    if not path.is_file():
+        raise CheckpointError(path, what, "is not a regular file")
+    size = path.stat().st_size
+    if size == 0:
+        raise CheckpointError(path, what, "empty file (0 bytes)")
+    return size
+
+
+def load_checkpoint(
+    path: str | os.PathLike,
+    *,
+    what: str,
+    kind: type | tuple[type, ...] = dict,
+    map_location: Any = "cpu",
+) -> Any:
+    """The object a `torch.save` file holds, rebuilt without running any code from the file.
+
+    what: what the file should be ("planner checkpoint", "trainer state" ...), for the message.
+    kind: the type the loaded object must have (default dict).
+    """
+    import torch
+
+    path = Path(path)
+    size = _check_file(path, what)
+    try:
+        with open(path, "rb") as f:
+            head = f.read(len(ZIP_MAGIC))
+    except OSError as exc:
+        raise CheckpointError(path, what, f"cannot be read: {describe(exc)}") from exc
+    if head != ZIP_MAGIC:
+        raise CheckpointError(
+            path, what, f"not a checkpoint: not a torch.save archive ({size} bytes of something else)"
+        )
+    if not zipfile.is_zipfile(path):
+        raise CheckpointError(
+            path, what, f"truncated or corrupt: the torch.save archive ({size} bytes) has no end"
+        )
+    try:
+        obj = torch.load(path, map_location=map_location, weights_only=True)
+    except Exception as exc:  # noqa: BLE001 - every failure is reported as one line
+        found = _GLOBAL.search(str(exc))
+        if isinstance(exc, torch.serialization.pickle.UnpicklingError) and found:
+            raise CheckpointError(
+                path,
+                what,
+                f"refused: it holds a Python object ({found.group(1)}) that only a load able to "
+                "run code would build; caps-rl checkpoints hold only tensors, numbers, strings, "
+                "lists and dicts",
+            ) from exc
+        raise CheckpointError(path, what, f"truncated or corrupt: {describe(exc)}") from exc
+    if not isinstance(obj, kind):
+        names = kind.__name__ if isinstance(kind, type) else " or ".join(k.__name__ for k in kind)
+        raise CheckpointError(
+            path, what, f"not a {what}: it holds a {type(obj).__name__}, expected a {names}"
+        )
+    return obj
+
+
+def require_keys(obj: dict, keys: tuple[str, ...], path: str | os.PathLike, what: str) -> None:
+    """CheckpointError naming the first of ``keys`` that ``obj`` (a loaded checkpoint) lacks."""
+    missing = [k for k in keys if k not in obj]
+    if missing:
+        have = ", ".join(sorted(map(str, obj))[:8]) or "none"
+        raise CheckpointError(
+            path, what, f"not a {what}: no {missing[0]!r} entry (its keys: {have})"
+        )
+
+
+@contextlib.contextmanager
+def reading(path: str | os.PathLike, what: str) -> Iterator[None]:
+    """Turn any exception raised inside the block into a CheckpointError about ``path``."""
+    try:
+        yield
+    except CheckpointError:
+        raise
+    except Exception as exc:  # noqa: BLE001 - every failure is reported as one line
+        raise CheckpointError(path, what, f"cannot be restored: {describe(exc)}") from exc
+
+
+def load_json(path: str | os.PathLike, *, what: str) -> Any:
+    """A JSON file (a manifest, TorchRL's dump metadata); CheckpointError if absent or invalid."""
+    path = Path(path)
+    _check_file(path, what)
+    with reading(path, what), open(path) as f:
+        return json.load(f)
+
+
+def _leaves(folder: Path, meta: dict, prefix: tuple = ()) -> Iterator[tuple]:
+    """Every tensor entry a TensorDict ``meta.json`` names (nested folders included)."""
+    for key, value in meta.items():
+        if not isinstance(value, dict) or key.startswith("_"):
+            continue
+        if "dtype" in value:
+            yield (*prefix, key)
+        elif "type" in value:
+            sub = folder / key / "meta.json"
+            if sub.is_file():
+                with reading(sub, "TensorDict metadata"), open(sub) as f:
+                    yield from _leaves(folder / key, json.load(f), (*prefix, key))
+
+
+def load_tensordict(path: str | os.PathLike, *, what: str):
+    """A memory-mapped TensorDict folder, read-only, pickled entries refused, every entry present."""
+    from tensordict import TensorDict
+
+    path = Path(path)
+    if not path.exists():
+        raise CheckpointError(path, what, "no such directory")
+    if not path.is_dir():
+        raise CheckpointError(path, what, "not a directory")
+    meta = load_json(path / "meta.json", what=f"{what} metadata")
+    if not isinstance(meta, dict):
+        raise CheckpointError(path / "meta.json", f"{what} metadata", "not a TensorDict meta.json")
+    with reading(path, what):
+        td = TensorDict.load_memmap(path, allow_pickle=False, mode="r")
+    have = set(td.keys(include_nested=True, leaves_only=True))
+    for key in _leaves(path, meta):
+        if (key if len(key) > 1 else key[0]) not in have:
+            file = path.joinpath(*key[:-1], f"{key[-1]}.memmap")
+            raise CheckpointError(path, what, f"the entry {'.'.join(key)!r} is missing ({file})")
+    return td
+
+
+__all__ = [
+    "CheckpointError",
+    "describe",
+    "load_checkpoint",
+    "load_json",
+    "load_tensordict",
+    "one_line",
+    "reading",
+    "require_keys",
+]
