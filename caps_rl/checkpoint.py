@@ -94,7 +94,9 @@ def load_checkpoint(
         raise CheckpointError(path, what, f"cannot be read: {describe(exc)}") from exc
     if head != ZIP_MAGIC:
         raise CheckpointError(
-            path, what, f"not a checkpoint: not a torch.save archive ({size} bytes of something else)"
+            path,
+            what,
+            f"not a checkpoint: not a torch.save archive ({size} bytes of something else)",
         )
     if not zipfile.is_zipfile(path):
         raise CheckpointError(
