@@ -57,8 +57,9 @@ def describe(exc: BaseException) -> str:
     return f"{type(exc).__name__}: {message}"
 
 
-def _check_file(path: Path, what: str) -> int:
-    """The size of ``path``; CheckpointError if it is missing, not a regular file or empty."""
+def check_file(path: str | os.PathLike, what: str) -> int:
+    """The size of the file ``path``; CheckpointError if it is missing, not a regular file or empty."""
+    path = Path(path)
     if not path.exists():
         raise CheckpointError(path, what, "no such file")
     if path.is_dir():
@@ -86,7 +87,7 @@ def load_checkpoint(
     import torch
 
     path = Path(path)
-    size = _check_file(path, what)
+    size = check_file(path, what)
     try:
         with open(path, "rb") as f:
             head = f.read(len(ZIP_MAGIC))
@@ -147,7 +148,7 @@ def reading(path: str | os.PathLike, what: str) -> Iterator[None]:
 def load_json(path: str | os.PathLike, *, what: str) -> Any:
     """A JSON file (a manifest, TorchRL's dump metadata); CheckpointError if absent or invalid."""
     path = Path(path)
-    _check_file(path, what)
+    check_file(path, what)
     with reading(path, what), open(path) as f:
         return json.load(f)
 
@@ -190,6 +191,7 @@ def load_tensordict(path: str | os.PathLike, *, what: str):
 
 __all__ = [
     "CheckpointError",
+    "check_file",
     "describe",
     "load_checkpoint",
     "load_json",

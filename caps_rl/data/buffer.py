@@ -32,6 +32,8 @@ from tensordict import TensorDictBase
 from torchrl.data import LazyMemmapStorage, RandomSampler, TensorDictReplayBuffer
 from torchrl.data.replay_buffers.samplers import Sampler
 
+from caps_rl.checkpoint import CheckpointError, load_json, load_tensordict, reading
+
 CLUSTER_KEY = "cluster_id"
 MANIFEST = "manifest.json"
 RB_DIR = "rb"  # TorchRL's dumps layout inside a buffer directory
@@ -247,9 +249,15 @@ def _resolve(directory: str | os.PathLike) -> Path:
 
 
 def read_manifest(directory: str | os.PathLike) -> dict:
-    """The manifest of a saved buffer (len, capacity, sampler, meta); ValueError if none."""
-    with open(_resolve(directory) / MANIFEST) as f:
-        return json.load(f)
+    """The manifest of a saved buffer (len, capacity, sampler, meta); ValueError if none or bad."""
+    path = _resolve(directory) / MANIFEST
+    manifest = load_json(path, what="buffer manifest")
+    ok = isinstance(manifest, dict) and all(
+        isinstance(manifest.get(k), int) and manifest[k] >= 0 for k in ("len", "capacity")
+    )
+    if not ok or manifest["len"] > manifest["capacity"]:
+        raise CheckpointError(path, "buffer manifest", "not a caps-rl buffer manifest")
+    return manifest
 
 
 def is_buffer_dir(directory: str | os.PathLike) -> bool:
@@ -286,8 +294,10 @@ def restore_buffer(rb: TensorDictReplayBuffer, directory: str | os.PathLike) -> 
     """Load the buffer saved in `directory` into the (empty) buffer `rb`; returns the saved `meta`.
 
     The storage is copied into `rb`'s own scratch memmap, so later writes to `rb` never touch the
-    saved copy. Same sampler class and capacity: `rb.loads` (sampler state restored); otherwise
-    storage and counters are restored and the sampler is told about every item (`register_items`).
+    saved copy. Same sampler class and capacity: storage, writer and sampler state restored (what
+    `rb.loads` restores, read without pickle); otherwise storage and counters are restored and the
+    sampler is told about every item (`register_items`). A missing, truncated or foreign file is a
+    one-line `CheckpointError` (a ValueError) naming it.
     """
     path = _resolve(directory)
     manifest = read_manifest(path)
@@ -305,37 +315,51 @@ def restore_buffer(rb: TensorDictReplayBuffer, directory: str | os.PathLike) -> 
     scratch = getattr(rb.storage, "scratch_dir", None)
     if scratch and Path(scratch).absolute() == (path / RB_DIR / "storage").absolute():
         raise ValueError("the live buffer's scratch_dir must not be the saved storage directory")
+    n = manifest["len"]
+    saved = _saved_storage(path, n)
     if cap != manifest["capacity"]:  # copy the items over, oldest first, then the counters
-        from tensordict import TensorDict
-
-        saved = TensorDict.load_memmap(path / RB_DIR / "storage")
-        n = manifest["len"]
         cursor = int(_read_writer_meta(path).get("cursor", n)) % manifest["capacity"]
         order = torch.arange(n) if n < manifest["capacity"] else (torch.arange(n) + cursor) % n
         for start in range(0, n, 4096):
             rb.extend(saved[order[start : start + 4096]])
         rb.writer._write_count = manifest["write_count"]
-    elif _sampler_name(rb.sampler) == manifest["sampler"]:
-        batch_size = rb._batch_size
-        rb.loads(path / RB_DIR)
-        rb._batch_size = batch_size  # rb.loads restores the saved one; the caller's wins
     else:
-        rb.storage.loads(path / RB_DIR / "storage")
-        rb.writer.loads(path / RB_DIR / "writer")
-        register_items(rb)
-    if len(rb) != manifest["len"]:
-        raise ValueError(
-            f"loaded {len(rb)} samples from {str(path)!r}, manifest says {manifest['len']}"
-        )
+        # not TorchRL's rb.loads / storage.loads: they unpickle `prefetch.pkl` and load the storage
+        # with allow_pickle=True (a buffer directory could run code); the same state, safely:
+        rb.storage.set(torch.arange(n), saved[:n])
+        writer = path / RB_DIR / "writer"
+        _read_writer_meta(path, required=True)
+        with reading(writer, "buffer writer state"):
+            rb.writer.loads(writer)
+        if _sampler_name(rb.sampler) == manifest["sampler"]:
+            with reading(path / RB_DIR / "sampler", "buffer sampler state"):
+                rb.sampler.loads(path / RB_DIR / "sampler")
+        else:
+            register_items(rb)
+    if len(rb) != n:
+        raise CheckpointError(path, "saved buffer", f"holds {len(rb)} samples, its manifest {n}")
     return manifest.get("meta", {})
 
 
-def _read_writer_meta(path: Path) -> dict:
-    files = sorted((path / RB_DIR / "writer").glob("*.json"))
-    if not files:
+def _saved_storage(path: Path, n: int) -> TensorDictBase:
+    """The saved storage of a buffer directory (read-only, no pickle), checked to hold ``n`` items."""
+    storage = path / RB_DIR / "storage"
+    saved = load_tensordict(storage, what="saved buffer storage")
+    if saved.batch_dims < 1 or saved.batch_size[0] < n:
+        raise CheckpointError(
+            storage, "saved buffer storage", f"holds {saved.batch_size} items, its manifest {n}"
+        )
+    return saved
+
+
+def _read_writer_meta(path: Path, required: bool = False) -> dict:
+    file = path / RB_DIR / "writer" / "metadata.json"
+    if not required and not file.exists():
         return {}
-    with open(files[0]) as f:
-        return json.load(f)
+    meta = load_json(file, what="buffer writer state")
+    if not isinstance(meta, dict) or not isinstance(meta.get("cursor"), int):
+        raise CheckpointError(file, "buffer writer state", "no integer 'cursor'")
+    return meta
 
 
 def written_total(rb: TensorDictReplayBuffer) -> int:

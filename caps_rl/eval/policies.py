@@ -14,7 +14,6 @@ per episode, so results do not depend on which worker ran which scenario.
 
 from __future__ import annotations
 
-import os
 from collections.abc import Callable
 from typing import TYPE_CHECKING, Any, Protocol, runtime_checkable
 
@@ -332,8 +331,9 @@ def _checkpoint_driver(checkpoint: str | None = None, **kw: Any) -> Driver:
     whatever ``register_checkpoint_loader`` installed in this process."""
     if not checkpoint:
         raise ValueError("policy=checkpoint needs checkpoint=PATH (a trained planner checkpoint)")
-    if not os.path.isfile(checkpoint):
-        raise ValueError(f"checkpoint={checkpoint!r}: no such file")
+    from caps_rl.checkpoint import check_file
+
+    check_file(checkpoint, "planner checkpoint")  # missing, a directory, empty: one clear line
     loader = _CHECKPOINT_LOADER.get("loader", PlannerDriver)
     return loader(checkpoint, **kw)
 

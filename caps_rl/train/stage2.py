@@ -181,17 +181,75 @@ def save_checkpoint(path: str | os.PathLike, checkpoint: dict[str, Any]) -> Path
 
 
 def load_planner(path: str | os.PathLike, map_location: str | torch.device = "cpu"):
-    """The `Planner` of a checkpoint written with `planner_entries` (train_offline, the trainer), in eval mode."""
+    """The `Planner` of a checkpoint written with `planner_entries` (train_offline, the trainer), in eval mode.
+
+    Read with `caps_rl.checkpoint.load_checkpoint` (weights_only: nothing in the file runs). Every way
+    the file can be wrong (missing, not a checkpoint, truncated, a stage I file, a config or weights
+    that do not fit this version's scene contract) is a one-line `CheckpointError` naming the file.
+    """
+    from caps_rl.checkpoint import CheckpointError, load_checkpoint, reading, require_keys
     from caps_rl.models.planner import Planner
 
-    if not os.path.isfile(path):
-        raise ValueError(f"checkpoint {str(path)!r}: no such file")
-    ckpt = torch.load(path, map_location=map_location, weights_only=False)
-    if not isinstance(ckpt, dict) or ckpt.get("format") != PLANNER_FORMAT or "planner" not in ckpt:
-        raise ValueError(
-            f"checkpoint {str(path)!r} is not a caps-rl planner checkpoint (format {PLANNER_FORMAT!r}, "
-            "keys planner_cfg + planner)"
+    what = "planner checkpoint"
+    ckpt = load_checkpoint(path, what=what, map_location=map_location)
+    if ckpt.get("format") != PLANNER_FORMAT:
+        if "stage1" in ckpt and "planner" not in ckpt:
+            problem = (
+                "a stage I checkpoint (stage1_cfg + stage1), not a planner: give the planner.pt "
+                "next to it or a train_offline checkpoint.pt"
+            )
+        else:
+            problem = (
+                f"not a caps-rl planner checkpoint: format {ckpt.get('format')!r}, "
+                f"expected {PLANNER_FORMAT!r}"
+            )
+        raise CheckpointError(path, what, problem)
+    require_keys(ckpt, ("planner_cfg", "planner"), path, what)
+    with reading(path, f"{what}: its planner_cfg"):
+        cfg = planner_config_from_dict(ckpt["planner_cfg"])
+    problem = scene_contract_mismatch(cfg)
+    if problem:
+        raise CheckpointError(path, what, f"does not fit this caps-rl's scene contract: {problem}")
+    with reading(path, f"{what}: its planner_cfg"):
+        planner = Planner(cfg)
+    weights = ckpt["planner"]
+    if not isinstance(weights, dict):
+        raise CheckpointError(path, what, f"its planner weights are a {type(weights).__name__}")
+    problem = _weights_mismatch(planner.state_dict(), weights)
+    if problem:
+        raise CheckpointError(
+            path, what, f"its weights do not fit its config and this caps-rl's scene: {problem}"
         )
-    planner = Planner(planner_config_from_dict(ckpt["planner_cfg"]))
-    planner.load_state_dict(ckpt["planner"])
+    with reading(path, what):
+        planner.load_state_dict(weights)
     return planner.eval()
+
+
+def scene_contract_mismatch(cfg) -> str | None:
+    """What of a `PlannerConfig` contradicts the scene contract (caps_rl.sim.scene), or None."""
+    from caps_rl.sim.scene import FUTURE_STEPS
+
+    dec = cfg.decoder
+    if dec.future_steps != FUTURE_STEPS:
+        return (
+            f"decoder.future_steps={dec.future_steps}, the scene's plans have {FUTURE_STEPS} steps"
+        )
+    bad = [s for s in dec.offroad_check_steps if not 0 <= s < FUTURE_STEPS]
+    if bad:
+        return f"decoder.offroad_check_steps has {bad[0]}, outside the {FUTURE_STEPS} plan steps"
+    return None
+
+
+def _weights_mismatch(expected: dict, saved: dict) -> str | None:
+    """The first entry whose presence or shape differs between a model's state_dict and a file's."""
+    for key, want in expected.items():
+        have = saved.get(key)
+        if have is None:
+            return f"no entry {key!r}"
+        if not isinstance(have, torch.Tensor) or tuple(have.shape) != tuple(want.shape):
+            shape = list(have.shape) if isinstance(have, torch.Tensor) else type(have).__name__
+            return f"{key} is {shape} in the file, {list(want.shape)} here"
+    extra = sorted(set(saved) - set(expected))
+    if extra:
+        return f"unexpected entry {extra[0]!r}"
+    return None
