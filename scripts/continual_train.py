@@ -5,7 +5,9 @@
 
 Config: configs/continual_train.yaml on the schema caps_rl/config.py::TrainConfig. An unknown key or a
 wrong type exits (Hydra, status 1) naming the key; an out-of-range value or an impossible resume exits
-with status 2 naming the key; both before anything is written. SIGTERM / Ctrl-C stop at the next
+with status 2 naming the key; both before anything is written. A resume whose checkpoint or round
+data is missing, truncated or not what it should be (a pickle that would run code included) exits
+with status 2 and one line naming the file, before anything in run_dir changes. SIGTERM / Ctrl-C stop at the next
 safe point and exit with 128 + the signal number; a failed write (a full disk) exits with status 1
 and one line; in both cases the same command resumes after the last complete round.
 """
@@ -27,18 +29,27 @@ EXIT_IO_ERROR = 1
 register()
 
 
+def bad_input(message: str) -> None:
+    print(f"continual_train.py: {message}", file=sys.stderr)
+    sys.exit(EXIT_BAD_INPUT)
+
+
 @hydra.main(version_base=None, config_path=CONFIG_DIR, config_name="continual_train")
 def main(cfg: DictConfig) -> None:
+    from caps_rl.checkpoint import CheckpointError
     from caps_rl.stops import StopRequested
     from caps_rl.train.trainer import ContinualTrainer, RunIOError
 
     try:
-        trainer = ContinualTrainer(cfg)
+        trainer = ContinualTrainer(cfg)  # a resume reads and checks all its files here
     except ConfigError as exc:
-        print(f"continual_train.py: config error: {exc}", file=sys.stderr)
-        sys.exit(EXIT_BAD_INPUT)
+        bad_input(f"config error: {exc}")
+    except CheckpointError as exc:  # a checkpoint or round data file of the run dir is bad
+        bad_input(f"error: {exc}")
     try:
         trainer.run()
+    except CheckpointError as exc:
+        bad_input(f"error: {exc}")
     except StopRequested as exc:  # SIGTERM / Ctrl-C: stopped cleanly, resumable
         sys.exit(exc.exit_code)
     except RunIOError as exc:  # a full disk, a failed write: nothing committed is lost

@@ -318,7 +318,8 @@ def restore_buffer(rb: TensorDictReplayBuffer, directory: str | os.PathLike) -> 
     n = manifest["len"]
     saved = _saved_storage(path, n)
     if cap != manifest["capacity"]:  # copy the items over, oldest first, then the counters
-        cursor = int(_read_writer_meta(path).get("cursor", n)) % manifest["capacity"]
+        meta = read_writer_meta(path / RB_DIR / "writer", required=False)
+        cursor = int(meta.get("cursor", n)) % manifest["capacity"]
         order = torch.arange(n) if n < manifest["capacity"] else (torch.arange(n) + cursor) % n
         for start in range(0, n, 4096):
             rb.extend(saved[order[start : start + 4096]])
@@ -328,7 +329,7 @@ def restore_buffer(rb: TensorDictReplayBuffer, directory: str | os.PathLike) -> 
         # with allow_pickle=True (a buffer directory could run code); the same state, safely:
         rb.storage.set(torch.arange(n), saved[:n])
         writer = path / RB_DIR / "writer"
-        _read_writer_meta(path, required=True)
+        read_writer_meta(writer)
         with reading(writer, "buffer writer state"):
             rb.writer.loads(writer)
         if _sampler_name(rb.sampler) == manifest["sampler"]:
@@ -352,8 +353,10 @@ def _saved_storage(path: Path, n: int) -> TensorDictBase:
     return saved
 
 
-def _read_writer_meta(path: Path, required: bool = False) -> dict:
-    file = path / RB_DIR / "writer" / "metadata.json"
+def read_writer_meta(writer_dir: str | os.PathLike, required: bool = True) -> dict:
+    """TorchRL's writer dump in ``writer_dir`` (its JSON: cursor, write count), checked; {} if
+    absent and not ``required``; a CheckpointError naming the file if missing or bad."""
+    file = Path(writer_dir) / "metadata.json"
     if not required and not file.exists():
         return {}
     meta = load_json(file, what="buffer writer state")
@@ -384,6 +387,7 @@ __all__ = [
     "load_buffer",
     "make_buffer",
     "read_manifest",
+    "read_writer_meta",
     "reassign_clusters",
     "register_items",
     "restore_buffer",

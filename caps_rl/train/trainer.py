@@ -199,6 +199,48 @@ def _diff_frozen(old: Mapping, new: Mapping, prefix: str = "") -> str | None:
     return None
 
 
+# what a trainer state.pt must hold to be read at all (the rest is checked as it is restored)
+STATE_KEYS = ("version", "round", "config", "counters", "data_rounds", "buffer_len", "cluster_ids")
+
+
+def load_state(checkpoint_dir: str) -> dict:
+    """``state.pt`` of a round checkpoint, read with ``caps_rl.checkpoint.load_checkpoint``
+    (weights_only: nothing in it runs); CheckpointError (one line) if it is not a trainer state."""
+    from caps_rl.checkpoint import CheckpointError, load_checkpoint, require_keys
+
+    path = os.path.join(checkpoint_dir, STATE_FILE)
+    what = "trainer state"
+    st = load_checkpoint(path, what=what)
+    require_keys(st, STATE_KEYS, path, what)
+    if st["version"] != STATE_VERSION:
+        raise CheckpointError(
+            path, what, f"state version {st['version']!r}; this caps-rl reads {STATE_VERSION}"
+        )
+    if not isinstance(st["config"], Mapping) or not isinstance(st["data_rounds"], Mapping):
+        raise CheckpointError(path, what, "its config or data_rounds is not a dict")
+    return st
+
+
+def _make_strategy(cfg: TrainConfig):
+    """The run's SamplingStrategy (its TorchRL sampler) of a config."""
+    from caps_rl.clustering import make_sampler
+
+    s = cfg.sampler
+    return make_sampler(
+        s.name,
+        cfg.buffer.capacity,
+        num_clusters=s.num_clusters,
+        alpha=s.alpha,
+        beta=s.beta,
+        weighting=s.weighting,
+        unlabelled_priority=s.unlabelled_priority,
+        per_alpha=s.per_alpha,
+        per_beta=s.per_beta,
+        per_eps=s.per_eps,
+        seed=cfg.seed,
+    )
+
+
 class ContinualTrainer:
     """The continual DAgger run of a ``TrainConfig`` (see module docstring).
 
@@ -243,13 +285,14 @@ class ContinualTrainer:
 
     # ------------------------------------------------------------------ construction
     def _check_frozen(self) -> None:
+        """Resume: read the checkpoint's state.pt and every file the resume will read, and compare
+        the frozen config keys; all before anything in run_dir is touched (CheckpointError or
+        ConfigError, one line)."""
         if self.resume_from is None:
             return
         from caps_rl.config import ConfigError
 
-        saved = torch.load(
-            os.path.join(self.resume_from, STATE_FILE), map_location="cpu", weights_only=False
-        )
+        saved = load_state(self.resume_from)
         old = {k: saved["config"].get(k) for k in FROZEN_KEYS}
         new = {k: as_dict(self.cfg)[k] for k in FROZEN_KEYS}
         bad = _diff_frozen(old, new)
@@ -259,10 +302,24 @@ class ContinualTrainer:
                 f"differs from the run being resumed in {self.run_dir!r}; "
                 "use the same value or a new run_dir",
             )
+        self._check_resume_files(saved)
         self._saved_state = saved
 
+    def _check_resume_files(self, st: Mapping) -> None:
+        """Read (without keeping) the round data logs and the writer and sampler dumps a resume from
+        ``st`` needs: a missing, truncated or foreign file is a CheckpointError naming it."""
+        from caps_rl.checkpoint import reading
+        from caps_rl.data.buffer import read_writer_meta
+
+        for _ in self._round_logs(st):
+            pass
+        if int(st["buffer_len"]):
+            read_writer_meta(os.path.join(self.resume_from, "writer"))
+            folder = os.path.join(self.resume_from, "sampler")
+            with reading(folder, "buffer sampler state"):
+                _make_strategy(self.cfg).sampler.loads(folder)  # a fresh sampler, thrown away
+
     def _build(self) -> None:
-        from caps_rl.clustering import make_sampler
         from caps_rl.models.planner import Planner, PlannerConfig, Stage1Config, Stage1Model
 
         cfg = self.cfg
@@ -279,20 +336,7 @@ class ContinualTrainer:
         self.planner_opt = torch.optim.AdamW(
             self.planner.parameters(), lr=cfg.stage2.lr, weight_decay=cfg.stage2.weight_decay
         )
-        s = cfg.sampler
-        self.strategy = make_sampler(
-            s.name,
-            cfg.buffer.capacity,
-            num_clusters=s.num_clusters,
-            alpha=s.alpha,
-            beta=s.beta,
-            weighting=s.weighting,
-            unlabelled_priority=s.unlabelled_priority,
-            per_alpha=s.per_alpha,
-            per_beta=s.per_beta,
-            per_eps=s.per_eps,
-            seed=cfg.seed,
-        )
+        self.strategy = _make_strategy(cfg)
         self.stage1_model = None
         self.stage1_opt = None
         if self.strategy.needs_stage1:
@@ -335,7 +379,10 @@ class ContinualTrainer:
             cfg.buffer.capacity, sampler=self.strategy.sampler, batch_size=batch, scratch_dir=live
         )
         if self.resume_from is not None:
-            self._load_state(self._saved_state)
+            from caps_rl.checkpoint import reading
+
+            with reading(os.path.join(self.resume_from, STATE_FILE), "trainer state"):
+                self._load_state(self._saved_state)
         # data of rounds after the resumed checkpoint belongs to the interrupted round: redone
         data_root = os.path.join(self.run_dir, DATA_DIR)
         if os.path.isdir(data_root):
@@ -346,32 +393,73 @@ class ContinualTrainer:
     def _round_data_dir(self, r: int) -> str:
         return os.path.join(self.run_dir, DATA_DIR, f"round_{r:04d}")
 
+    def _round_logs(self, st: Mapping):
+        """(folder, slots, samples) of every round data log that the buffer of ``st`` still holds
+        samples of, each read safely (weights_only slots, read-only pickle-free memmap) and checked;
+        samples is None for a round that inserted nothing."""
+        from caps_rl.checkpoint import CheckpointError, load_checkpoint, load_tensordict
+
+        cap = self.cfg.buffer.capacity
+        for r in sorted(int(k) for k in st["data_rounds"]):
+            folder = self._round_data_dir(r)
+            w0, w1 = st["data_rounds"][r]
+            if not os.path.isdir(folder):
+                if w1 > st["counters"]["samples_written"] - cap and w1 > w0:
+                    raise CheckpointError(
+                        folder,
+                        f"round {r} data",
+                        f"missing: samples of round {r} are in the buffer of {self.resume_from}",
+                    )
+                continue
+            path = os.path.join(folder, "slots.pt")
+            slots = load_checkpoint(path, what=f"round {r} data slots", kind=torch.Tensor)
+            if (
+                slots.ndim != 1
+                or slots.dtype != torch.long
+                or (len(slots) and not (0 <= int(slots.min()) and int(slots.max()) < cap))
+            ):
+                raise CheckpointError(
+                    path, f"round {r} data slots", f"not a 1-D int64 tensor of slots in [0, {cap})"
+                )
+            samples = None
+            if len(slots):
+                samples = load_tensordict(
+                    os.path.join(folder, "samples"), what=f"round {r} data samples"
+                )
+                if samples.batch_dims != 1 or samples.batch_size[0] != len(slots):
+                    raise CheckpointError(
+                        os.path.join(folder, "samples"),
+                        f"round {r} data samples",
+                        f"holds {list(samples.batch_size)} samples, its slots.pt {len(slots)}",
+                    )
+            yield folder, slots, samples
+
     def _restore_buffer(self, st: Mapping) -> None:
         """Rebuild the live buffer of a checkpoint: replay the round data logs into their slots, then
         the writer and sampler states (TorchRL dumps) and the cluster ids of the checkpoint."""
-        from tensordict import TensorDict
+        from caps_rl.checkpoint import CheckpointError, reading
+        from caps_rl.data.buffer import read_writer_meta
 
         ck = self.resume_from
-        for r in sorted(int(k) for k in st["data_rounds"]):
-            folder = self._round_data_dir(r)
-            if not os.path.isdir(folder):
-                w0, w1 = st["data_rounds"][r]
-                if w1 > st["counters"]["samples_written"] - self.cfg.buffer.capacity and w1 > w0:
-                    raise ValueError(
-                        f"resume: {folder} (samples of round {r} still in the buffer) is missing"
-                    )
-                continue
-            slots = torch.load(os.path.join(folder, "slots.pt"))
-            if len(slots):
-                self.rb.storage.set(slots, TensorDict.load_memmap(os.path.join(folder, "samples")))
+        for folder, slots, samples in self._round_logs(st):
+            if samples is not None:
+                with reading(folder, "round data"):
+                    self.rb.storage.set(slots, samples)
         n = int(st["buffer_len"])
         if n:
-            self.rb.writer.loads(os.path.join(ck, "writer"))
-            self.rb.sampler.loads(os.path.join(ck, "sampler"))
+            read_writer_meta(os.path.join(ck, "writer"))
+            for name, what in (
+                ("writer", "buffer writer state"),
+                ("sampler", "buffer sampler state"),
+            ):
+                with reading(os.path.join(ck, name), what):
+                    getattr(self.rb, name).loads(os.path.join(ck, name))
             self.rb.storage._storage.get("cluster_id")[:n] = st["cluster_ids"].to(torch.int16)
         if len(self.rb) != n:
-            raise ValueError(
-                f"resume: rebuilt {len(self.rb)} samples from {ck}, the checkpoint says {n}"
+            raise CheckpointError(
+                ck,
+                "round checkpoint",
+                f"its data logs rebuild {len(self.rb)} samples, its state {n}",
             )
 
     # ------------------------------------------------------------------ checkpoint / resume

@@ -16,57 +16,16 @@ from pathlib import Path
 
 import pytest
 import torch
-from tensordict import TensorDict
+from script_runs import CONTINUAL as SCRIPT
+from script_runs import TINY
+from script_runs import run_continual as run_script
+from script_runs import script_env as _env
 
+from caps_rl.checkpoint import load_checkpoint, load_tensordict
 from caps_rl.train.trainer import EPISODE_STRIDE, ContinualTrainer, round_specs
 
-ROOT = Path(__file__).resolve().parents[2]
-SCRIPT = ROOT / "scripts" / "continual_train.py"
 WANDB = str(Path(sys.executable).with_name("wandb"))
-TINY = [
-    "progress=false",
-    "collect.episodes_per_round=2",
-    "collect.max_episode_s=6",
-    "buffer.capacity=2000",
-    "sampler.num_clusters=8",
-    "model.encoder.d_model=16",
-    "model.encoder.n_heads=2",
-    "model.encoder.n_layers=1",
-    "model.encoder.subgraph_layers=1",
-    "model.encoder.dim_feedforward=32",
-    "model.decoder.hidden=16",
-    "model.decoder.target_hidden=16",
-    "model.decoder.n_top_targets=4",
-    "model.vq.restart_buffer=512",
-    "model.vq.n_codes=8",
-    "stage1.steps=2",
-    "stage1.batch_size=8",
-    "stage2.steps=2",
-    "stage2.batch_size=8",
-    "logger.cluster_examples=1",
-    "logger.table_clusters=4",
-]
 pytestmark = pytest.mark.slow
-
-
-def _env() -> dict:
-    env = dict(os.environ, PYTHONUNBUFFERED="1", WANDB_SILENT="true")
-    env.pop("WANDB_MODE", None)  # the default must be offline without it
-    # a wandb service started by this pytest process (tests/test_logging.py) would be shared with the
-    # children through WANDB_SERVICE; a SIGKILLed child then leaves its run "in use" in that service
-    env.pop("WANDB_SERVICE", None)
-    return env
-
-
-def run_script(run_dir, *args, timeout=600) -> subprocess.CompletedProcess:
-    return subprocess.run(
-        [sys.executable, str(SCRIPT), f"run_dir={run_dir}", *TINY, *args],
-        capture_output=True,
-        text=True,
-        timeout=timeout,
-        env=_env(),
-        cwd=run_dir.parent,
-    )
 
 
 def read_run(path) -> dict:
@@ -86,7 +45,7 @@ def offline_runs(run_dir: Path) -> list[Path]:
 
 def buffer_pairs(folder: Path) -> set[tuple[int, int]]:
     """(episode, step) of every sample saved in a memmap TensorDict folder (a data log or the live buffer)."""
-    td = TensorDict.load_memmap(folder)
+    td = load_tensordict(folder, what="samples")
     return set(
         zip(td.get(("meta", "episode")).tolist(), td.get(("meta", "step")).tolist(), strict=True)
     )
@@ -97,12 +56,12 @@ def final_pairs(run_dir: Path) -> list[tuple[int, int]]:
     from caps_rl.train.trainer import STATE_FILE
 
     ck = sorted((run_dir / "checkpoints").glob("round_*"))[-1]
-    st = torch.load(ck / STATE_FILE, weights_only=False)
+    st = load_checkpoint(ck / STATE_FILE, what="trainer state")
     pairs: dict[int, tuple[int, int]] = {}
     for r in sorted(st["data_rounds"]):
         folder = run_dir / "data" / f"round_{r:04d}"
-        slots = torch.load(folder / "slots.pt")
-        td = TensorDict.load_memmap(folder / "samples")
+        slots = load_checkpoint(folder / "slots.pt", what="slots", kind=torch.Tensor)
+        td = load_tensordict(folder / "samples", what="round data")
         for s, e, k in zip(
             slots.tolist(),
             td.get(("meta", "episode")).tolist(),

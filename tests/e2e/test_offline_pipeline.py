@@ -8,56 +8,19 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import os
 import subprocess
-import sys
-from pathlib import Path
 
 import pytest
-import torch
+from script_runs import COLLECT, OFFLINE_TINY, run_script
 
+from caps_rl.checkpoint import load_checkpoint
 from caps_rl.train.offline import CollectRunConfig, collect_dataset
-
-ROOT = Path(__file__).resolve().parents[2]
-TINY = [
-    "model.encoder.d_model=32",
-    "model.encoder.n_heads=2",
-    "model.encoder.n_layers=1",
-    "model.encoder.subgraph_layers=2",
-    "model.encoder.dim_feedforward=64",
-    "model.decoder.hidden=32",
-    "model.decoder.target_hidden=32",
-    "model.decoder.n_top_targets=4",
-    "model.vq.recon_hidden=32",
-    "sampler.num_clusters=4",
-    "stage1.steps=3",
-    "stage1.batch_size=8",
-    "stage2.batch_size=8",
-    "threads=1",
-    "progress=false",
-]
-COLLECT = [
-    "suite=train_mix",
-    "episodes=2",
-    "seed=3",
-    "workers=0",
-    "max_episode_s=3.0",
-    "progress=false",
-]
 
 pytestmark = pytest.mark.slow
 
 
 def run(script: str, *args: str, ok: bool = True) -> subprocess.CompletedProcess:
-    env = {**os.environ, "OMP_NUM_THREADS": "1", "WANDB_MODE": "disabled"}
-    proc = subprocess.run(
-        [sys.executable, str(ROOT / "scripts" / script), *args],
-        cwd=ROOT,
-        env=env,
-        capture_output=True,
-        text=True,
-        timeout=600,
-    )
+    proc = run_script(script, *args, WANDB_MODE="disabled")
     if ok and proc.returncode != 0:
         raise AssertionError(
             f"{script} failed ({proc.returncode}):\n{proc.stdout[-3000:]}\n{proc.stderr[-3000:]}"
@@ -100,11 +63,11 @@ def test_collect_train_offline_evaluate(tmp_path):
             "sampler=caps",
             "steps=3",
             f"output={run_dir}",
-            *TINY,
+            *OFFLINE_TINY,
         )
     )
     assert trained["stage1"]["steps"] == 3 and trained["stage2"]["steps"] == 3
-    ckpt = torch.load(run_dir / "checkpoint.pt", weights_only=False)
+    ckpt = load_checkpoint(run_dir / "checkpoint.pt", what="train_offline checkpoint")
     for key in (
         "planner",
         "planner_cfg",
