@@ -179,8 +179,19 @@ def load_tensordict(path: str | os.PathLike, *, what: str):
     meta = load_json(path / "meta.json", what=f"{what} metadata")
     if not isinstance(meta, dict):
         raise CheckpointError(path / "meta.json", f"{what} metadata", "not a TensorDict meta.json")
-    with reading(path, what):
+    try:
         td = TensorDict.load_memmap(path, allow_pickle=False, mode="r")
+    except Exception as exc:  # noqa: BLE001 - every failure is reported as one line
+        if "Refusing to load pickled" in str(exc):
+            problem = (
+                "refused: it holds pickled (non-tensor) data that only a load able to run code "
+                "would read; caps-rl saves only tensors here"
+            )
+        elif "smaller than the required mapping size" in str(exc):
+            problem = f"truncated: {describe(exc)}"
+        else:
+            problem = f"cannot be read: {describe(exc)}"
+        raise CheckpointError(path, what, problem) from exc
     have = set(td.keys(include_nested=True, leaves_only=True))
     for key in _leaves(path, meta):
         if (key if len(key) > 1 else key[0]) not in have:

@@ -1052,9 +1052,13 @@ class CAPSPrioritizedSampler(Sampler):
             raise FileNotFoundError(f"{meta} not found: not a {type(self).__name__} checkpoint")
         with open(meta) as file:
             config = json.load(file)
-        arrays = {
-            name: np.load(path / f"{name}.npy", allow_pickle=False)
-            for name in _ARRAYS
-            if (path / f"{name}.npy").exists()
-        }
+        arrays = {}
+        for name in _ARRAYS:
+            file = path / f"{name}.npy"
+            if not file.exists():
+                raise FileNotFoundError(f"{file} not found: the sampler array {name!r} is missing")
+            try:
+                arrays[name] = np.load(file, allow_pickle=False)
+            except ValueError as exc:  # truncated or not an .npy file: name the file
+                raise ValueError(f"{file}: {exc}") from exc
         self._restore(config, arrays)

@@ -93,3 +93,102 @@ def run_continual(run_dir: Path, *args: str, timeout: float = 600) -> subprocess
     return run_script(
         CONTINUAL, f"run_dir={run_dir}", *TINY, *args, cwd=run_dir.parent, timeout=timeout
     )
+
+
+# --- many short script runs: forked from one warm interpreter --------------------------------------
+
+_WARM = r"""
+import atexit, json, os, runpy, signal, sys, traceback
+import hydra, omegaconf, tensordict, torch, torchrl  # what every script start pays for (about 6 s)
+import caps_rl.eval.report, caps_rl.sim.scenarios, caps_rl.train.offline, caps_rl.train.trainer
+print(json.dumps({"ready": True}), flush=True)
+for line in sys.stdin:
+    req = json.loads(line)
+    pid = os.fork()
+    if pid == 0:  # the child: `python SCRIPT ARGS` from here on
+        signal.alarm(req["timeout"])  # a run that hangs is killed (SIGALRM)
+        for fd, name in ((1, "stdout"), (2, "stderr")):
+            os.dup2(os.open(req[name], os.O_WRONLY | os.O_CREAT | os.O_TRUNC), fd)
+        os.dup2(os.open(os.devnull, os.O_RDONLY), 0)
+        os.chdir(req["cwd"])
+        os.environ.clear()
+        os.environ.update(req["env"])
+        sys.argv = [req["script"], *req["args"]]
+        sys.path[0] = os.path.dirname(req["script"])
+        code = 0
+        try:
+            runpy.run_path(req["script"], run_name="__main__")
+        except SystemExit as exc:  # as the interpreter does at exit
+            if exc.code is None or isinstance(exc.code, int):
+                code = exc.code or 0
+            else:
+                print(exc.code, file=sys.stderr)
+                code = 1
+        except BaseException:
+            traceback.print_exc()
+            code = 1
+        try:
+            atexit._run_exitfuncs()  # what the interpreter runs at exit (multiprocessing's cleanup)
+        finally:
+            sys.stdout.flush()
+            sys.stderr.flush()
+            os._exit(code)
+    _, status = os.waitpid(pid, 0)
+    print(json.dumps({"returncode": os.waitstatus_to_exitcode(status)}), flush=True)
+"""
+
+
+class WarmScripts:
+    """Runs scripts like `run_script`, each in a process of its own forked from one interpreter that
+    has already imported torch, tensordict, TorchRL, Hydra and caps_rl: the script file runs as
+    ``__main__`` with its own argv, cwd, environment, stdout/stderr and exit status, without paying
+    the imports again. For many short runs (the bad-file table); runs are one at a time."""
+
+    def __init__(self) -> None:
+        import json
+        import threading
+
+        self._json = json
+        self._lock = threading.Lock()
+        self._proc = subprocess.Popen(
+            [sys.executable, "-c", _WARM],
+            stdin=subprocess.PIPE,
+            stdout=subprocess.PIPE,
+            text=True,
+            env=script_env(),
+            cwd=ROOT,
+        )
+        ready = self._proc.stdout.readline()
+        if '"ready"' not in ready:
+            self.close()
+            raise RuntimeError(f"the warm interpreter did not start: {ready!r}")
+
+    def run(
+        self, script: str | Path, *args: str, cwd: Path, logs: Path, timeout: int = 600, **env: str
+    ) -> subprocess.CompletedProcess:
+        """`python scripts/<script> args` in ``cwd``; its output files go to ``logs`` (a folder)."""
+        logs.mkdir(parents=True, exist_ok=True)
+        req = {
+            "script": str(SCRIPTS / script),
+            "args": list(args),
+            "cwd": str(cwd),
+            "env": script_env(**env),
+            "stdout": str(logs / "stdout"),
+            "stderr": str(logs / "stderr"),
+            "timeout": int(timeout),
+        }
+        with self._lock:
+            self._proc.stdin.write(self._json.dumps(req) + "\n")
+            self._proc.stdin.flush()
+            reply = self._json.loads(self._proc.stdout.readline())
+        return subprocess.CompletedProcess(
+            [sys.executable, req["script"], *args],
+            reply["returncode"],
+            (logs / "stdout").read_text(),
+            (logs / "stderr").read_text(),
+        )
+
+    def close(self) -> None:
+        if self._proc.poll() is None:
+            self._proc.stdin.close()
+            self._proc.wait(timeout=60)
