@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import pytest
 import torch
+from code_running import RunsCode
 from torchrl.data import PrioritizedSampler, RandomSampler
 
 from caps_rl.data import buffer as B
@@ -55,6 +56,23 @@ def test_round_trip_same_sampler_keeps_data_counters_and_sampler_state(tmp_path)
     B.add_samples(rb2, scenes(2, start=100))
     rb3, _ = B.load_buffer(path, scratch_dir=tmp_path / "s3")
     assert torch.equal(B.stored(rb3)["ego_past"], B.stored(rb)["ego_past"])
+
+
+def test_loading_a_saved_buffer_unpickles_nothing(tmp_path):
+    """TorchRL's rb.loads unpickles the dump's prefetch.pkl; load_buffer never reads it."""
+    import pickle
+
+    rb = B.make_buffer(10, scratch_dir=tmp_path / "s1")
+    B.add_samples(rb, scenes(6))
+    path = B.save_buffer(rb, tmp_path / "buf")
+    prefetch = path / B.RB_DIR / "prefetch.pkl"
+    assert prefetch.is_file()  # what rb.dumps writes
+    marker = tmp_path / "MARKER"
+    prefetch.write_bytes(pickle.dumps(RunsCode(marker)))
+    rb2, _ = B.load_buffer(path, scratch_dir=tmp_path / "s2")
+    assert not marker.exists()
+    assert torch.equal(B.stored(rb2)["ego_past"], B.stored(rb)["ego_past"])
+    assert rb2.writer._cursor == rb.writer._cursor == 6
 
 
 def test_load_with_another_sampler_registers_every_item(tmp_path):

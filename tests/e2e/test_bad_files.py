@@ -15,7 +15,6 @@ with its own arguments, working directory, environment, output and exit status.
 from __future__ import annotations
 
 import hashlib
-import os
 import shutil
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -23,6 +22,7 @@ from pathlib import Path
 
 import pytest
 import torch
+from code_running import RunsCode
 from script_runs import COLLECT, OFFLINE_TINY, TINY, WarmScripts, run_continual, run_script
 
 from caps_rl.checkpoint import load_tensordict
@@ -33,16 +33,6 @@ CKPT = f"checkpoints/{ROUND}"
 DATA = f"data/{ROUND}"
 EVAL_ARGS = ["suite=quick", "limit=1", "workers=0", "progress=false"]
 RESUME_ARGS = ["rounds=3", "collect.workers=0", "eval.every=0", "logger.mode=disabled"]
-
-
-class RunsCode:
-    """Unpickling this runs ``touch marker`` (what a malicious checkpoint would do)."""
-
-    def __init__(self, marker: Path) -> None:
-        self.marker = marker
-
-    def __reduce__(self):
-        return (os.system, (f"touch {self.marker}",))
 
 
 # --- ways to damage a file (each gets the file and the case's marker path) ------------------------
