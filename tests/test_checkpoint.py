@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import pickle
+import zipfile
 
 import pytest
 import torch
@@ -73,9 +74,10 @@ def test_a_pickle_that_would_run_code_is_refused_and_runs_nothing(tmp_path, payl
     with pytest.raises(CheckpointError, match="refused: it holds a Python object"):
         load_checkpoint(path, what="planner checkpoint")
     assert not marker.exists()
-    if runs_code:  # the same file loaded the unsafe way does run it: what the refusal prevents
-        torch.load(path, weights_only=False)
-        assert marker.exists()
+    if runs_code:  # the file's pickle does call os.system (read as bytes, never unpickled)
+        with zipfile.ZipFile(path) as archive:
+            pickled = archive.read(next(n for n in archive.namelist() if n.endswith("data.pkl")))
+        assert b"posix" in pickled and b"system" in pickled and str(marker).encode() in pickled
 
 
 def test_plain_data_round_trips(tmp_path):

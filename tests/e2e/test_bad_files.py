@@ -32,7 +32,10 @@ ROUND = "round_0001"  # the last round of the source run: what a resume reads
 CKPT = f"checkpoints/{ROUND}"
 DATA = f"data/{ROUND}"
 EVAL_ARGS = ["suite=quick", "limit=1", "workers=0", "progress=false"]
-RESUME_ARGS = ["rounds=3", "collect.workers=0", "eval.every=0", "logger.mode=disabled"]
+# a small buffer, so that the copies of the run dir keep its live storage (run_dir/buffer) cheaply:
+# a failed resume must not delete that either
+RUN_ARGS = ["collect.workers=0", "eval.every=0", "logger.mode=disabled", "buffer.capacity=200"]
+RESUME_ARGS = ["rounds=3", *RUN_ARGS]
 
 
 # --- ways to damage a file (each gets the file and the case's marker path) ------------------------
@@ -146,7 +149,7 @@ class Case:
     @property
     def id(self) -> str:
         name = self.damage.__name__ if self.damage else "as_is"
-        return f"{self.entry}-{self.target.replace('/', '.')}-{name}"
+        return f"{self.entry}-{self.target.replace('/', '.') or 'run_dir'}-{name}"
 
 
 PLANNER = "planner.pt"
@@ -162,6 +165,7 @@ CASES = [
     Case("evaluate", PLANNER, stage1_file, "a stage I checkpoint"),
     Case("evaluate", PLANNER, plans_of_another_length, "decoder.future_steps=10"),
     Case("evaluate", PLANNER, map_points_of_another_size, "map_subgraph.point_proj.0.weight"),
+    Case("continual", "", None, "", ok=True),  # the control: the undamaged copy resumes
     Case("continual", f"{CKPT}/state.pt", remove, "no such file"),
     Case("continual", f"{CKPT}/state.pt", make_dir, "is a directory, not a file"),
     Case("continual", f"{CKPT}/state.pt", empty, "empty file (0 bytes)"),
@@ -217,11 +221,9 @@ def sources(tmp_path_factory) -> dict[str, Path]:
     """One tiny real continual run (2 rounds, caps) and one tiny real collection."""
     root = tmp_path_factory.mktemp("sources")
     run = root / "run"
-    res = run_continual(
-        run, "rounds=2", "collect.workers=0", "eval.every=0", "logger.mode=disabled"
-    )
+    res = run_continual(run, "rounds=2", *RUN_ARGS)
     assert res.returncode == 0, res.stderr[-3000:]
-    shutil.rmtree(run / "buffer")  # the live storage (scratch, rebuilt on resume): not copied
+    assert (run / "buffer").is_dir() and (run / "data" / ROUND / "slots.pt").is_file()
     data = root / "data"
     res = run_script("collect.py", *COLLECT, f"output={data}", WANDB_MODE="disabled")
     assert res.returncode == 0, res.stderr[-3000:]
@@ -285,8 +287,9 @@ def test_bad_file_is_one_clear_line_and_changes_nothing(case, sources, warm, tmp
     assert not out["ran_code"], "unpickling the file ran code"
     assert "Traceback" not in res.stderr + res.stdout, res.stderr[-3000:]
     assert not out["wrote_output"], "train_offline wrote its output from bad data"
-    if case.ok:  # the malicious file is never read: the script does its work
+    if case.ok:  # the control, or a malicious file that is never read: the script does its work
         assert res.returncode == 0, res.stderr[-3000:]
+        assert case.entry != "continual" or "resuming" in res.stdout, res.stdout[-3000:]
         return
     assert out["unchanged"], "a failed run changed what was saved"
     assert res.returncode == 2, res.stderr[-3000:]
