@@ -23,7 +23,7 @@ from pathlib import Path
 import pytest
 import torch
 from code_running import RunsCode
-from script_runs import COLLECT, OFFLINE_TINY, TINY, WarmScripts, run_continual, run_script
+from runs import COLLECT, OFFLINE_TINY, TINY, WarmScripts, run_script, run_tool
 
 from caps_rl.checkpoint import load_tensordict
 
@@ -221,11 +221,11 @@ def sources(tmp_path_factory) -> dict[str, Path]:
     """One tiny real continual run (2 rounds, caps) and one tiny real collection."""
     root = tmp_path_factory.mktemp("sources")
     run = root / "run"
-    res = run_continual(run, "rounds=2", *RUN_ARGS)
+    res = run_script(run, "rounds=2", *RUN_ARGS)
     assert res.returncode == 0, res.stderr[-3000:]
     assert (run / "buffer").is_dir() and (run / "data" / ROUND / "slots.pt").is_file()
     data = root / "data"
-    res = run_script("collect.py", *COLLECT, f"output={data}", WANDB_MODE="disabled")
+    res = run_tool("collect.py", *COLLECT, f"output={data}", WANDB_MODE="disabled")
     assert res.returncode == 0, res.stderr[-3000:]
     return {"run": run, "data": data}
 

@@ -11,15 +11,11 @@ import os
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import pytest
 import torch
-from script_runs import CONTINUAL as SCRIPT
-from script_runs import TINY
-from script_runs import run_continual as run_script
-from script_runs import script_env as _env
+from runs import SCRIPT, TINY, read_until, run_script, start_script
 
 from caps_rl.checkpoint import load_checkpoint, load_tensordict
 from caps_rl.train.trainer import EPISODE_STRIDE, ContinualTrainer, round_specs
@@ -151,26 +147,10 @@ def test_sigkill_mid_round_then_resume(tmp_path):
         "collect.workers=1",
         "eval.every=0",
     ]
-    proc = subprocess.Popen(
-        args,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.STDOUT,
-        text=True,
-        env=_env(),
-        cwd=tmp_path,
-        start_new_session=True,
-    )
-    seen = []
+    proc = start_script(args[1:], tmp_path)
     try:
-        deadline = time.monotonic() + 600
-        for line in proc.stdout:
-            seen.append(line)
-            if line.startswith("[round 1] stage2"):
-                os.killpg(
-                    proc.pid, signal.SIGKILL
-                )  # the trainer, its collector workers, wandb-core
-                break
-            assert time.monotonic() < deadline, "".join(seen[-30:])
+        seen = read_until(proc, "[round 1] stage2")
+        os.killpg(proc.pid, signal.SIGKILL)  # the trainer, its collector workers, wandb-core
         proc.wait(timeout=60)
     finally:
         if proc.poll() is None:
@@ -196,11 +176,10 @@ def test_sigkill_mid_round_then_resume(tmp_path):
     )  # no duplicates
     final = set(pairs)
     assert round0 <= final  # nothing of the completed round lost
-    # round 1 redone once: the same episode ids as the killed try, each a contiguous 0..T-1 run of steps
-    # (a learner-driven episode may end a step earlier or later than in the killed try: closed-loop
-    # rollouts of a learned planner are not bit-reproducible across processes)
+    # round 1 redone once, exactly as the killed try collected it (tests/e2e/test_exact_resume.py
+    # compares whole runs), each episode a contiguous 0..T-1 run of steps
     redo = {p for p in final if p[0] >= EPISODE_STRIDE}
-    assert {e for e, _ in redo} == {e for e, _ in killed_round1}
+    assert redo == killed_round1
     for ep in {e for e, _ in final}:
         steps = sorted(k for e, k in final if e == ep)
         assert steps == list(range(len(steps))), ep

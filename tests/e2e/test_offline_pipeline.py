@@ -11,7 +11,7 @@ import json
 import subprocess
 
 import pytest
-from script_runs import COLLECT, OFFLINE_TINY, run_script
+from runs import COLLECT, OFFLINE_TINY, run_tool
 
 from caps_rl.checkpoint import load_checkpoint
 from caps_rl.train.offline import CollectRunConfig, collect_dataset
@@ -20,7 +20,7 @@ pytestmark = pytest.mark.slow
 
 
 def run(script: str, *args: str, ok: bool = True) -> subprocess.CompletedProcess:
-    proc = run_script(script, *args, WANDB_MODE="disabled")
+    proc = run_tool(script, *args, WANDB_MODE="disabled", OMP_NUM_THREADS="1")
     if ok and proc.returncode != 0:
         raise AssertionError(
             f"{script} failed ({proc.returncode}):\n{proc.stdout[-3000:]}\n{proc.stderr[-3000:]}"

@@ -1,18 +1,23 @@
-"""The scripts run as a user runs them (subprocesses), on tiny budgets: shared by the e2e tests.
-
-`TINY` is the continual trainer's tiny run, `OFFLINE_TINY` / `COLLECT` the offline pipeline's.
-"""
+"""Shared by the end-to-end tests: how a script is run, and what two runs are compared on."""
 
 from __future__ import annotations
 
+import json
+import math
 import os
 import subprocess
 import sys
+import time
 from pathlib import Path
 
+import torch
+
+from caps_rl.checkpoint import load_tensordict
+from caps_rl.train.trainer import STATE_FILE
+
 ROOT = Path(__file__).resolve().parents[2]
-SCRIPTS = ROOT / "scripts"
-CONTINUAL = SCRIPTS / "continual_train.py"
+SCRIPT = ROOT / "scripts" / "continual_train.py"
+# a continual run of a few episodes and a handful of optimiser steps (the machine has 2 shared cores)
 TINY = [
     "progress=false",
     "collect.episodes_per_round=2",
@@ -36,6 +41,7 @@ TINY = [
     "logger.cluster_examples=1",
     "logger.table_clusters=4",
 ]
+# the offline pipeline's tiny budget (train_offline) and collection (collect)
 OFFLINE_TINY = [
     "model.encoder.d_model=32",
     "model.encoder.n_heads=2",
@@ -61,11 +67,24 @@ COLLECT = [
     "max_episode_s=3.0",
     "progress=false",
 ]
+# wall-clock figures: the only fields two equal runs may differ in
+WALL_KEYS = {
+    "collect_s",
+    "stage1_s",
+    "sampler_log_s",
+    "stage2_s",
+    "eval_s",
+    "checkpoint_s",
+    "wall_s",
+    "collect_sps",
+    "wall_time_s",
+}
 
 
 def script_env(**extra: str) -> dict:
-    """The environment of a script run: W&B's own default mode (offline), quiet, unbuffered."""
-    env = dict(os.environ, PYTHONUNBUFFERED="1", WANDB_SILENT="true", OMP_NUM_THREADS="1")
+    """The environment of a script run: unbuffered, W&B quiet and offline by default; ``extra`` adds
+    variables."""
+    env = dict(os.environ, PYTHONUNBUFFERED="1", WANDB_SILENT="true")
     env.pop("WANDB_MODE", None)  # the default must be offline without it
     # a wandb service started by this pytest process (tests/test_logging.py) would be shared with the
     # children through WANDB_SERVICE; a SIGKILLed child then leaves its run "in use" in that service
@@ -74,12 +93,24 @@ def script_env(**extra: str) -> dict:
     return env
 
 
-def run_script(
-    script: str | Path, *args: str, cwd: Path = ROOT, timeout: float = 600, **env: str
-) -> subprocess.CompletedProcess:
-    """``python scripts/<script> args...``, output captured; ``env`` adds environment variables."""
+def run_script(run_dir: Path, *args: str, timeout: float = 600) -> subprocess.CompletedProcess:
+    """scripts/continual_train.py on the TINY budget, to its end."""
     return subprocess.run(
-        [sys.executable, str(SCRIPTS / script), *args],
+        [sys.executable, str(SCRIPT), f"run_dir={run_dir}", *TINY, *args],
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        env=script_env(),
+        cwd=run_dir.parent,
+    )
+
+
+def run_tool(
+    script: str, *args: str, cwd: Path = ROOT, timeout: float = 600, **env: str
+) -> subprocess.CompletedProcess:
+    """``python scripts/<script> args...`` to its end, output captured; ``env`` adds variables."""
+    return subprocess.run(
+        [sys.executable, str(ROOT / "scripts" / script), *args],
         capture_output=True,
         text=True,
         timeout=timeout,
@@ -88,11 +119,89 @@ def run_script(
     )
 
 
-def run_continual(run_dir: Path, *args: str, timeout: float = 600) -> subprocess.CompletedProcess:
-    """The tiny continual run in ``run_dir`` (TINY plus ``args``)."""
-    return run_script(
-        CONTINUAL, f"run_dir={run_dir}", *TINY, *args, cwd=run_dir.parent, timeout=timeout
+def _strip_wall(obj):
+    if isinstance(obj, dict):
+        return {k: _strip_wall(v) for k, v in obj.items() if k not in WALL_KEYS}
+    if isinstance(obj, list):
+        return [_strip_wall(v) for v in obj]
+    return obj
+
+
+def fingerprint(run_dir: Path) -> dict:
+    """Everything two equal runs must share, as tensors and plain values."""
+    out: dict = {}
+    ckpts = sorted((run_dir / "checkpoints").glob("round_*"))
+    st = torch.load(ckpts[-1] / STATE_FILE, weights_only=True)
+    n = st["buffer_len"]
+    buffer = load_tensordict(run_dir / "buffer", what="live buffer")[:n]
+    for key, value in buffer.items(include_nested=True, leaves_only=True):
+        out[("buffer", key)] = value.clone()
+    out["cluster_ids"] = st["cluster_ids"]
+    for name in ("planner", "planner_opt", "stage1", "stage1_opt", "counters", "history"):
+        out[("state", name)] = _strip_wall(st[name])
+    for folder in sorted((run_dir / "models").glob("round_*")):
+        for f in sorted(folder.glob("*.pt")):
+            out[("models", folder.name, f.name)] = torch.load(f, weights_only=True)
+    for f in sorted((run_dir / "eval").glob("*.json")):
+        result = _strip_wall(json.loads(f.read_text()))
+        # video paths relative to the run dir (a run dir may have been moved since)
+        result["videos"] = ["eval/" + v.rsplit("/eval/", 1)[-1] for v in result.get("videos", [])]
+        out[("eval", f.name)] = result
+    return out
+
+
+def differences(a, b, where: str = "") -> list[str]:
+    """Paths at which two nested structures of tensors / dicts / lists / numbers differ."""
+    if isinstance(a, torch.Tensor) or isinstance(b, torch.Tensor):
+        if not (isinstance(a, torch.Tensor) and isinstance(b, torch.Tensor)):
+            return [f"{where}: tensor against {type(b).__name__}"]
+        if a.shape != b.shape or a.dtype != b.dtype:
+            return [f"{where}: {a.dtype}{list(a.shape)} against {b.dtype}{list(b.shape)}"]
+        same = torch.equal(a, b) or (
+            a.is_floating_point() and bool(((a == b) | (a.isnan() & b.isnan())).all())
+        )
+        return [] if same else [f"{where}: {int((a != b).sum())} of {a.numel()} values differ"]
+    if isinstance(a, dict) and isinstance(b, dict):
+        out = [f"{where}: key {k!r} in one only" for k in sorted(set(a) ^ set(b), key=str)]
+        for k in sorted(set(a) & set(b), key=str):
+            out += differences(a[k], b[k], f"{where}/{k}")
+        return out
+    if isinstance(a, (list, tuple)) and isinstance(b, (list, tuple)):
+        if len(a) != len(b):
+            return [f"{where}: length {len(a)} against {len(b)}"]
+        return [
+            d
+            for i, (x, y) in enumerate(zip(a, b, strict=True))
+            for d in differences(x, y, f"{where}[{i}]")
+        ]
+    if isinstance(a, float) and isinstance(b, float) and math.isnan(a) and math.isnan(b):
+        return []
+    return [] if a == b else [f"{where}: {a!r} against {b!r}"]
+
+
+def start_script(args: list[str], cwd: Path, *, merge_stderr: bool = True) -> subprocess.Popen:
+    """A script in a session of its own (its process group: trainer, workers), stdout as text."""
+    return subprocess.Popen(
+        [sys.executable, *args],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT if merge_stderr else subprocess.PIPE,
+        text=True,
+        env=script_env(),
+        cwd=cwd,
+        start_new_session=True,
     )
+
+
+def read_until(proc: subprocess.Popen, prefix: str, timeout: float = 600) -> list[str]:
+    """The lines `proc` printed up to and including the first that starts with `prefix`."""
+    seen: list[str] = []
+    deadline = time.monotonic() + timeout
+    for line in proc.stdout:
+        seen.append(line)
+        if line.startswith(prefix):
+            return seen
+        assert time.monotonic() < deadline, "".join(seen[-30:])
+    raise AssertionError(f"the run ended before {prefix!r}:\n" + "".join(seen[-30:]))
 
 
 # --- many short script runs: forked from one warm interpreter --------------------------------------
@@ -169,7 +278,7 @@ class WarmScripts:
         """`python scripts/<script> args` in ``cwd``; its output files go to ``logs`` (a folder)."""
         logs.mkdir(parents=True, exist_ok=True)
         req = {
-            "script": str(SCRIPTS / script),
+            "script": str(ROOT / "scripts" / script),
             "args": list(args),
             "cwd": str(cwd),
             "env": script_env(**env),
