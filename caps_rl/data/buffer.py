@@ -253,10 +253,19 @@ def read_manifest(directory: str | os.PathLike) -> dict:
     path = _resolve(directory) / MANIFEST
     manifest = load_json(path, what="buffer manifest")
     ok = isinstance(manifest, dict) and all(
-        isinstance(manifest.get(k), int) and manifest[k] >= 0 for k in ("len", "capacity")
+        isinstance(manifest.get(k), int) and manifest[k] >= 0
+        for k in ("len", "capacity", "write_count")
     )
-    if not ok or manifest["len"] > manifest["capacity"]:
-        raise CheckpointError(path, "buffer manifest", "not a caps-rl buffer manifest")
+    if (
+        not ok
+        or manifest["len"] > manifest["capacity"]
+        or not isinstance(manifest.get("meta"), dict)
+    ):
+        raise CheckpointError(
+            path,
+            "buffer manifest",
+            "not a caps-rl buffer manifest (len, capacity, write_count, meta)",
+        )
     return manifest
 
 
@@ -321,13 +330,15 @@ def restore_buffer(rb: TensorDictReplayBuffer, directory: str | os.PathLike) -> 
         meta = read_writer_meta(path / RB_DIR / "writer", required=False)
         cursor = int(meta.get("cursor", n)) % manifest["capacity"]
         order = torch.arange(n) if n < manifest["capacity"] else (torch.arange(n) + cursor) % n
-        for start in range(0, n, 4096):
-            rb.extend(saved[order[start : start + 4096]])
+        with reading(path / RB_DIR / "storage", "saved buffer storage"):
+            for start in range(0, n, 4096):
+                rb.extend(saved[order[start : start + 4096]])
         rb.writer._write_count = manifest["write_count"]
     else:
         # not TorchRL's rb.loads / storage.loads: they unpickle `prefetch.pkl` and load the storage
         # with allow_pickle=True (a buffer directory could run code); the same state, safely:
-        rb.storage.set(torch.arange(n), saved[:n])
+        with reading(path / RB_DIR / "storage", "saved buffer storage"):
+            rb.storage.set(torch.arange(n), saved[:n])  # another version's fields: one line too
         writer = path / RB_DIR / "writer"
         read_writer_meta(writer)
         with reading(writer, "buffer writer state"):

@@ -329,7 +329,10 @@ class ContinualTrainer:
                 f"differs from the run being resumed in {self.run_dir!r}; "
                 "use the same value or a new run_dir",
             )
-        self._check_resume_files(saved)
+        from caps_rl.checkpoint import reading
+
+        with reading(os.path.join(self.resume_from, STATE_FILE), "trainer state"):
+            self._check_resume_files(saved)  # a malformed entry of state.pt: about state.pt
         self._saved_state = saved
 
     def _check_resume_files(self, st: Mapping) -> None:
