@@ -16,8 +16,8 @@ from pathlib import Path
 import pytest
 import torch
 from runs import SCRIPT, TINY, read_until, run_script, start_script
-from tensordict import TensorDict
 
+from caps_rl.checkpoint import load_checkpoint, load_tensordict
 from caps_rl.train.trainer import EPISODE_STRIDE, ContinualTrainer, round_specs
 
 WANDB = str(Path(sys.executable).with_name("wandb"))
@@ -41,7 +41,7 @@ def offline_runs(run_dir: Path) -> list[Path]:
 
 def buffer_pairs(folder: Path) -> set[tuple[int, int]]:
     """(episode, step) of every sample saved in a memmap TensorDict folder (a data log or the live buffer)."""
-    td = TensorDict.load_memmap(folder)
+    td = load_tensordict(folder, what="samples")
     return set(
         zip(td.get(("meta", "episode")).tolist(), td.get(("meta", "step")).tolist(), strict=True)
     )
@@ -52,12 +52,12 @@ def final_pairs(run_dir: Path) -> list[tuple[int, int]]:
     from caps_rl.train.trainer import STATE_FILE
 
     ck = sorted((run_dir / "checkpoints").glob("round_*"))[-1]
-    st = torch.load(ck / STATE_FILE, weights_only=False)
+    st = load_checkpoint(ck / STATE_FILE, what="trainer state")
     pairs: dict[int, tuple[int, int]] = {}
     for r in sorted(st["data_rounds"]):
         folder = run_dir / "data" / f"round_{r:04d}"
-        slots = torch.load(folder / "slots.pt")
-        td = TensorDict.load_memmap(folder / "samples")
+        slots = load_checkpoint(folder / "slots.pt", what="slots", kind=torch.Tensor)
+        td = load_tensordict(folder / "samples", what="round data")
         for s, e, k in zip(
             slots.tolist(),
             td.get(("meta", "episode")).tolist(),
