@@ -52,7 +52,7 @@ def describe(exc: BaseException) -> str:
     if isinstance(exc, FileNotFoundError):
         return f"a file it needs is missing: {exc.filename or exc}"
     if isinstance(exc, json.JSONDecodeError):
-        return f"invalid JSON ({exc.msg} at line {exc.lineno}): truncated or not written by caps-rl"
+        return f"invalid JSON ({exc.msg}, line {exc.lineno}): truncated or not written by caps-rl"
     message = one_line(str(exc)) or "(no message)"
     return f"{type(exc).__name__}: {message}"
 
@@ -149,8 +149,11 @@ def load_json(path: str | os.PathLike, *, what: str) -> Any:
     """A JSON file (a manifest, TorchRL's dump metadata); CheckpointError if absent or invalid."""
     path = Path(path)
     check_file(path, what)
-    with reading(path, what), open(path) as f:
-        return json.load(f)
+    try:
+        with open(path) as f:
+            return json.load(f)
+    except (OSError, ValueError) as exc:  # unreadable, not UTF-8, invalid JSON
+        raise CheckpointError(path, what, describe(exc)) from exc
 
 
 def _leaves(folder: Path, meta: dict, prefix: tuple = ()) -> Iterator[tuple]:
@@ -163,8 +166,7 @@ def _leaves(folder: Path, meta: dict, prefix: tuple = ()) -> Iterator[tuple]:
         elif "type" in value:
             sub = folder / key / "meta.json"
             if sub.is_file():
-                with reading(sub, "TensorDict metadata"), open(sub) as f:
-                    yield from _leaves(folder / key, json.load(f), (*prefix, key))
+                yield from _leaves(folder / key, load_json(sub, what="metadata"), (*prefix, key))
 
 
 def load_tensordict(path: str | os.PathLike, *, what: str):

@@ -33,6 +33,7 @@ that group's CDF step. Group and run lookups go through guide tables (branch-fre
 
 from __future__ import annotations
 
+import errno
 import json
 import math
 import warnings
@@ -1056,7 +1057,7 @@ class CAPSPrioritizedSampler(Sampler):
         for name in _ARRAYS:
             file = path / f"{name}.npy"
             if not file.exists():
-                raise FileNotFoundError(f"{file} not found: the sampler array {name!r} is missing")
+                raise FileNotFoundError(errno.ENOENT, f"sampler array {name!r} missing", str(file))
             try:
                 arrays[name] = np.load(file, allow_pickle=False)
             except ValueError as exc:  # truncated or not an .npy file: name the file

@@ -124,8 +124,10 @@ def pickled_storage_entry(path: Path, marker: Path) -> None:
 
     td = load_tensordict(path, what="storage").clone()
     td["extra"] = NonTensorData(RunsCode(marker), batch_size=td.batch_size)
+    torchrl_meta = (path / "storage_metadata.json").read_bytes()  # TorchRL's, beside tensordict's
     shutil.rmtree(path)
     td.memmap(path)
+    (path / "storage_metadata.json").write_bytes(torchrl_meta)
 
 
 def malicious_prefetch(path: Path, marker: Path) -> None:
@@ -181,7 +183,7 @@ CASES = [
     Case("continual", f"{DATA}/samples/meta.json", truncate, "invalid JSON"),
     Case("continual", f"{CKPT}/writer/metadata.json", remove, "no such file"),
     Case("continual", f"{CKPT}/writer/metadata.json", truncate, "invalid JSON"),
-    Case("continual", f"{CKPT}/sampler/perm.npy", remove, "the sampler array 'perm' is missing"),
+    Case("continual", f"{CKPT}/sampler/perm.npy", remove, "a file it needs is missing"),
     Case("continual", f"{CKPT}/sampler/codes.npy", truncate, "cannot be restored"),
     Case("train_offline", "no_such_dir", None, "is not a buffer directory"),
     Case("train_offline", "manifest.json", None, "is not a buffer directory"),
