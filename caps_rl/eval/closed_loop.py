@@ -341,6 +341,15 @@ def save_gif(frames: Sequence[np.ndarray], path: str, fps: float = 1.0 / (VIDEO_
     return path
 
 
+def _worker_driver(policy, driver_kwargs: dict | None) -> Driver:
+    """This process's driver for (policy, kwargs): built once, reused for every scenario."""
+    key = (_policy_name(policy), repr(sorted((driver_kwargs or {}).items())))
+    if _WORKER.get("key") != key:
+        _WORKER["driver"] = _build_driver(policy, driver_kwargs)
+        _WORKER["key"] = key
+    return _WORKER["driver"]
+
+
 def evaluate_spec(
     spec,
     policy,
@@ -353,7 +362,6 @@ def evaluate_spec(
     The driver is built once per process (cached) and reset per episode. With ``video_dir``, a
     failed scenario (no success) leaves ``<family>_<seed>_<policy>.gif`` there (row key ``video``).
     """
-    key = (_policy_name(policy), repr(sorted((driver_kwargs or {}).items())))
     frames: list[np.ndarray] = []
     counter = {"n": 0}
 
@@ -365,12 +373,9 @@ def evaluate_spec(
         counter["n"] += 1
 
     try:
-        if _WORKER.get("key") != key:
-            _WORKER["driver"] = _build_driver(policy, driver_kwargs)
-            _WORKER["key"] = key
         log = run_episode(
             spec,
-            _WORKER["driver"],
+            _worker_driver(policy, driver_kwargs),
             scenario_factory=scenario_factory or _make_scenario,
             on_step=grab if video_dir else None,
         )
@@ -400,12 +405,8 @@ def evaluate_specs(
     """Several scenarios -> their rows: side by side in lock-step (``run_lockstep``) when the
     driver plans in batches and no videos are asked for, one after the other otherwise."""
     specs = list(specs)
-    key = (_policy_name(policy), repr(sorted((driver_kwargs or {}).items())))
     try:
-        if _WORKER.get("key") != key:
-            _WORKER["driver"] = _build_driver(policy, driver_kwargs)
-            _WORKER["key"] = key
-        driver = _WORKER["driver"]
+        driver = _worker_driver(policy, driver_kwargs)
     except Exception:  # noqa: BLE001 - evaluate_spec turns it into error rows
         driver = None
     if len(specs) == 1 or video_dir or not hasattr(driver, "plan_scenes"):
@@ -458,14 +459,13 @@ def run_suite(
         total=len(specs), desc=f"eval {name}", unit="scn", disable=not progress, dynamic_ncols=True
     )
 
-    def run(chunk: list[int]) -> list[dict]:
-        picked = [specs[i] for i in chunk]
-        return evaluate_specs(picked, policy, driver_kwargs, video_dir, scenario_factory)
-
     try:
         if workers <= 1 or len(chunks) <= 1:
             for chunk in chunks:
-                for i, row in zip(chunk, run(chunk), strict=True):
+                out = evaluate_specs(
+                    [specs[i] for i in chunk], policy, driver_kwargs, video_dir, scenario_factory
+                )
+                for i, row in zip(chunk, out, strict=True):
                     rows[i] = row
                 bar.update(len(chunk))
         else:
