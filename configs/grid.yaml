@@ -25,3 +25,8 @@ variants:
   caps_alpha0.5: [sampler.name=caps, sampler.alpha=0.5]
   caps_alpha1: [sampler.name=caps, sampler.alpha=1.0]
   caps_effective_number: [sampler.name=caps, sampler.weighting=effective_number]
+  # the weight-average check on val (stage2.ema_decay; results/val/): the same cells with EMA
+  uniform_ema: [sampler.name=uniform, stage2.ema_decay=0.995]
+  caps_alpha1_ema: [sampler.name=caps, sampler.alpha=1.0, stage2.ema_decay=0.995]
+  caps_alpha0.5_ema: [sampler.name=caps, sampler.alpha=0.5, stage2.ema_decay=0.995]
+  caps_effective_number_ema: [sampler.name=caps, sampler.weighting=effective_number, stage2.ema_decay=0.995]
