@@ -7,7 +7,7 @@ between keys, a missing checkpoint on ``resume=true``) is checked by ``validate`
 ``ConfigError`` (a ValueError) naming the key, before the run writes anything.
 
 The model sizes reuse the models' own dataclasses (``EncoderConfig``, ``DecoderConfig``,
-``VQConfig``) so there is one list of model keys; their ``__post_init__`` range checks run when
+``VQConfig``, ``FSQConfig``) so there is one list of model keys; their ``__post_init__`` range checks run when
 ``to_object`` builds them and are re-raised under the ``model.`` key.
 """
 
@@ -21,6 +21,8 @@ from typing import Any
 
 from caps_rl.models.decoder import DecoderConfig
 from caps_rl.models.encoder import EncoderConfig
+from caps_rl.models.fsq import FSQConfig
+from caps_rl.models.planner import QUANTIZERS
 from caps_rl.models.vq import VQConfig
 from caps_rl.sim.perception import PERCEPTIONS, NoiseParams
 
@@ -127,8 +129,10 @@ class ModelConfig:
 
     encoder: EncoderConfig = field(default_factory=EncoderConfig)
     decoder: DecoderConfig = field(default_factory=DecoderConfig)
+    quantizer: str = "vq"  # stage I's quantiser: vq (codebook, model.vq) | fsq (grid, model.fsq)
     vq: VQConfig = field(default_factory=VQConfig)
-    vq_weight: float = 1.0
+    fsq: FSQConfig = field(default_factory=FSQConfig)  # prod(levels) codes
+    vq_weight: float = 1.0  # weight of the quantiser's loss (VQ or FSQ) in stage I
 
 
 @dataclass
@@ -282,12 +286,15 @@ def to_config(cfg: Any) -> TrainConfig:
             raise ConfigError(key, msg) from None
         except ValueError as exc:  # a model dataclass' __post_init__
             msg = str(exc)
-            m = re.match(r"(EncoderConfig|DecoderConfig|VQConfig|NoiseParams)\.(\w+)", msg)
+            m = re.match(
+                r"(EncoderConfig|DecoderConfig|VQConfig|FSQConfig|NoiseParams)\.(\w+)", msg
+            )
             if m is not None:
                 part = {
                     "EncoderConfig": "model.encoder",
                     "DecoderConfig": "model.decoder",
                     "VQConfig": "model.vq",
+                    "FSQConfig": "model.fsq",
                     "NoiseParams": "noise",
                 }[m[1]]
                 raise ConfigError(f"{part}.{m[2]}", msg) from None
@@ -406,11 +413,10 @@ def validate(cfg: TrainConfig) -> None:
     _number("sampler.per_alpha", s.per_alpha, 0.0)
     _number("sampler.per_beta", s.per_beta, 0.0, 1.0)
     _number("sampler.per_eps", s.per_eps, 0.0, lo_open=True)
-    if s.name.startswith("caps") and cfg.model.vq.n_codes != s.num_clusters:
-        raise ConfigError(
-            "model.vq.n_codes",
-            f"{cfg.model.vq.n_codes} must equal sampler.num_clusters={s.num_clusters} for sampler={s.name}",
-        )
+    m = cfg.model
+    _choice("model.quantizer", m.quantizer, QUANTIZERS)
+    if s.name.startswith("caps"):
+        check_codes(m, s.num_clusters, f"for sampler={s.name}")
 
     _number("model.vq_weight", cfg.model.vq_weight, 0.0)
 
@@ -445,6 +451,23 @@ def validate(cfg: TrainConfig) -> None:
     _number("logger.table_clusters", lg.table_clusters, 0, integer=True)
 
     check_resume(cfg)
+
+
+def check_codes(m: ModelConfig, num_clusters: int, why: str) -> None:
+    """The stage I quantiser labels ``num_clusters`` clusters: ``model.vq.n_codes`` (vq) or
+    ``prod(model.fsq.levels)`` (fsq) must equal it; ConfigError naming that key otherwise."""
+    if m.quantizer == "fsq":
+        if m.fsq.n_codes != num_clusters:
+            raise ConfigError(
+                "model.fsq.levels",
+                f"{list(m.fsq.levels)} give {m.fsq.n_codes} codes; their product must equal "
+                f"sampler.num_clusters={num_clusters} {why}",
+            )
+    elif m.vq.n_codes != num_clusters:
+        raise ConfigError(
+            "model.vq.n_codes",
+            f"{m.vq.n_codes} must equal sampler.num_clusters={num_clusters} {why}",
+        )
 
 
 def latest_checkpoint(run_dir: str) -> str | None:

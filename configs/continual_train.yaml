@@ -85,11 +85,21 @@ model:
     target_hidden: 32
     n_top_targets: 6
     map_point_stride: 4
+  # stage I's quantiser on the ego token, whose code ids are the CAPS clusters:
+  #   vq  = the paper's VQ-VAE codebook (model.vq: EMA, k-means init, dead-code restart)
+  #   fsq = finite scalar quantisation (Mentzer et al. 2023; model.fsq): z -> len(levels) scalars,
+  #         each bounded and rounded to its level count; prod(levels) codes, no codebook loss, no
+  #         dead codes. prod(levels) must equal sampler.num_clusters for the caps samplers, e.g.
+  #         model.quantizer=fsq model.fsq.levels=[4,4,4] (64), or [2,4] with sampler.num_clusters=8
+  quantizer: vq
   vq:
     n_codes: ${sampler.num_clusters}
     init_batches: 4     # k-means init on 4 batches (>= num_clusters samples)
     dead_after: 5       # short rounds: restart unused codes quickly (else the codebook collapses)
-  vq_weight: 1.0
+  fsq:
+    levels: [4, 4, 4]   # L_i per projected dim; even L is offset by half a step as in the paper
+    live_window: 5      # [stage I steps] a code used this recently counts as live (like dead_after)
+  vq_weight: 1.0        # weight of the quantiser's loss (VQ: recon + commitment; FSQ: recon)
 
 stage1:
   every: 1

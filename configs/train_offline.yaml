@@ -35,8 +35,11 @@ model:                    # sizes shared by the stage I model and the planner (c
     d_model: 128
     n_heads: 4
     n_layers: 3
+  quantizer: vq            # vq | fsq (finite scalar quantisation: see configs/continual_train.yaml)
   vq:
     n_codes: ${sampler.num_clusters}   # overridden to sampler.num_clusters in any case
+  fsq:
+    levels: [4, 4, 4]                  # quantizer=fsq: prod(levels) must equal sampler.num_clusters
 
 hydra:
   run:

@@ -34,7 +34,12 @@ def _configs(spec: dict):
     m = to_config({"model": spec["model"]}).model
     planner = PlannerConfig(encoder=replace(m.encoder, use_future=False), decoder=m.decoder)
     stage1 = Stage1Config(
-        encoder=replace(m.encoder, use_future=True), decoder=m.decoder, vq=m.vq, vq_weight=1.0
+        encoder=replace(m.encoder, use_future=True),
+        decoder=m.decoder,
+        vq=m.vq,
+        vq_weight=1.0,
+        quantizer=m.quantizer,
+        fsq=m.fsq,
     )
     return planner, stage1
 

@@ -1,4 +1,4 @@
-"""CAPS labels: the VQ code id of each sample's ego token under a trained stage I model.
+"""CAPS labels: the code id (VQ or FSQ) of each sample's ego token under a trained stage I model.
 
 The code of `z_e^ego` (the encoder saw past and hindsight future of ego, agents and map) is the
 sample's cluster. Labels are computed in eval mode, chunk by chunk, and depend only on the model's
@@ -28,7 +28,7 @@ class VQClusterer:
 
     @property
     def num_clusters(self) -> int:
-        return self.model.cfg.vq.n_codes
+        return self.model.vq.n_codes
 
     def fit(self, samples: TensorDictBase | None = None) -> VQClusterer:
         return self

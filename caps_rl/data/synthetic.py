@@ -104,15 +104,23 @@ def tiny_planner_config():
     )
 
 
-def tiny_stage1_config(variant: str = "caps", n_codes: int = 8):
+def tiny_stage1_config(variant: str = "caps", n_codes: int = 8, fsq_levels=None):
+    """A tiny stage I config; ``fsq_levels`` (e.g. ``(2, 4)``) switches the quantiser to FSQ."""
     from caps_rl.models.decoder import DecoderConfig
     from caps_rl.models.encoder import EncoderConfig
+    from caps_rl.models.fsq import FSQConfig
     from caps_rl.models.planner import Stage1Config
     from caps_rl.models.vq import VQConfig
 
+    fsq = (
+        {}
+        if fsq_levels is None
+        else {"quantizer": "fsq", "fsq": FSQConfig(tuple(fsq_levels), recon_hidden=32)}
+    )
     return Stage1Config.variant(
         variant,
         encoder=EncoderConfig(use_future=True, **TINY_ENCODER),
         decoder=DecoderConfig(**TINY_DECODER),
         vq=VQConfig(n_codes=n_codes, recon_hidden=32),
+        **fsq,
     )

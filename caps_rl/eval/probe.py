@@ -128,7 +128,7 @@ def embed_scenes(model, scenes, batch_size: int = 256) -> tuple[np.ndarray, ...]
                 zs.append(model.encode(td).float())
             z_e = torch.cat(zs)
             codes = model.vq.assign(z_e)
-            z_q = model.vq.codebook[codes]
+            z_q = model.vq.code_vectors(codes)
     finally:
         model.train(was)
     return z_e.cpu().numpy(), codes.cpu().numpy().astype(np.int64), z_q.cpu().numpy()

@@ -1,4 +1,4 @@
-"""CAPS models: VectorNet encoder, TNT planner decoder, VQ clustering module, stage I/II models."""
+"""CAPS models: VectorNet encoder, TNT planner decoder, VQ / FSQ clustering module, stage I/II models."""
 
 from caps_rl.models.decoder import (
     DecoderConfig,
@@ -13,6 +13,7 @@ from caps_rl.models.decoder import (
     select_trajectory,
 )
 from caps_rl.models.encoder import EncoderConfig, PolylineSubgraph, VectorNetEncoder
+from caps_rl.models.fsq import FiniteScalarQuantizer, FSQConfig
 from caps_rl.models.planner import (
     PLANNER_IN_KEYS,
     STAGE1_VARIANTS,
@@ -32,6 +33,8 @@ __all__ = [
     "STAGE1_VARIANTS",
     "DecoderConfig",
     "EncoderConfig",
+    "FSQConfig",
+    "FiniteScalarQuantizer",
     "Planner",
     "PlannerConfig",
     "PlannerPolicy",

@@ -1,7 +1,8 @@
 """The two CAPS models, cluster labelling and the TorchRL policy wrapper.
 
-- ``Stage1Model``: encoder with the hindsight futures -> VQ on the ego token -> the quantised token
-  is the decoder's context -> TNT reconstructs the ego future. Its code ids are the clusters.
+- ``Stage1Model``: encoder with the hindsight futures -> quantiser on the ego token (the VQ, or FSQ
+  with ``quantizer="fsq"``) -> the quantised token is the decoder's context -> TNT reconstructs the
+  ego future. Its code ids are the clusters.
 - ``Planner`` (alias ``Stage2Model``): encoder on past-only inputs -> TNT -> plan; the per-sample
   imitation loss is returned for PER priorities and CAPS importance weights.
 - ``cluster_ids``: deterministic code ids of a batch of scenes.
@@ -19,7 +20,11 @@ from torch import Tensor, nn
 
 from caps_rl.models.decoder import DecoderConfig, TNTDecoder, TNTOutput
 from caps_rl.models.encoder import EncoderConfig, VectorNetEncoder
+from caps_rl.models.fsq import FiniteScalarQuantizer, FSQConfig
 from caps_rl.models.vq import VectorQuantizer, VQConfig, code_usage
+
+# The stage I quantisers: the VQ-VAE codebook of the paper, or finite scalar quantisation (FSQ).
+QUANTIZERS = ("vq", "fsq")
 
 # Scene keys a past-only planner reads (everything else in a sample is label, hindsight or meta).
 PLANNER_IN_KEYS = (
@@ -71,22 +76,39 @@ def _check_type(name: str, value, kind) -> None:
 
 @dataclass
 class Stage1Config:
-    """Stage I: encoder (with futures), decoder, quantiser, and the VQ loss weight."""
+    """Stage I: encoder (with futures), decoder, quantiser, and the quantiser's loss weight.
+
+    ``quantizer``: ``vq`` (the codebook of ``vq``) or ``fsq`` (the grid of ``fsq.levels``); the
+    other one's settings are kept but unused. A config saved before FSQ existed has neither key
+    and loads as ``vq``.
+    """
 
     encoder: EncoderConfig = field(default_factory=lambda: EncoderConfig(use_future=True))
     decoder: DecoderConfig = field(default_factory=DecoderConfig)
     vq: VQConfig = field(default_factory=VQConfig)
-    vq_weight: float = 1.0
+    vq_weight: float = 1.0  # weight of the quantiser's loss (VQ or FSQ) in stage I's total
+    quantizer: str = "vq"  # vq | fsq
+    fsq: FSQConfig = field(default_factory=FSQConfig)
 
     def __post_init__(self) -> None:
         _check_type("Stage1Config.encoder", self.encoder, EncoderConfig)
         _check_type("Stage1Config.decoder", self.decoder, DecoderConfig)
         _check_type("Stage1Config.vq", self.vq, VQConfig)
+        _check_type("Stage1Config.fsq", self.fsq, FSQConfig)
+        if self.quantizer not in QUANTIZERS:
+            raise ValueError(
+                f"Stage1Config.quantizer must be one of {list(QUANTIZERS)}, got {self.quantizer!r}"
+            )
         if not self.encoder.use_future:
             raise ValueError(
                 "Stage1Config.encoder.use_future must be True (stage I sees the futures)"
             )
         _check_weight("Stage1Config.vq_weight", self.vq_weight)
+
+    @property
+    def n_codes(self) -> int:
+        """Codes of the configured quantiser (the number of clusters it labels)."""
+        return self.fsq.n_codes if self.quantizer == "fsq" else self.vq.n_codes
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -99,6 +121,7 @@ class Stage1Config:
             "encoder": (EncoderConfig, "Stage1Config.encoder"),
             "decoder": (DecoderConfig, "Stage1Config.decoder"),
             "vq": (VQConfig, "Stage1Config.vq"),
+            "fsq": (FSQConfig, "Stage1Config.fsq"),
         }
         for key, (kind, name) in parts.items():
             if key in data:
@@ -160,14 +183,25 @@ def _weighted_mean(per_sample: Tensor, weights: Tensor | None) -> Tensor:
     return (weights * per_sample).mean()
 
 
+def make_quantizer(cfg: Stage1Config) -> VectorQuantizer | FiniteScalarQuantizer:
+    """The quantiser of a stage I config on its ego token (``d_model``)."""
+    if cfg.quantizer == "fsq":
+        return FiniteScalarQuantizer(cfg.encoder.d_model, cfg.fsq)
+    return VectorQuantizer(cfg.encoder.d_model, cfg.vq)
+
+
 class Stage1Model(nn.Module):
-    """Generative planner through the VQ bottleneck; its codes cluster the samples."""
+    """Generative planner through the quantiser's bottleneck; its codes cluster the samples.
+
+    ``self.vq`` is the quantiser, a ``VectorQuantizer`` or a ``FiniteScalarQuantizer`` (the
+    attribute keeps its name so that the weights of runs saved before FSQ load as they are).
+    """
 
     def __init__(self, cfg: Stage1Config | None = None) -> None:
         super().__init__()
         self.cfg = cfg = cfg or Stage1Config()
         self.encoder = VectorNetEncoder(cfg.encoder)
-        self.vq = VectorQuantizer(cfg.encoder.d_model, cfg.vq)
+        self.vq = make_quantizer(cfg)
         self.decoder = TNTDecoder(cfg.encoder.d_model, cfg.decoder)
 
     def encode(self, td: TensorDictBase) -> Tensor:
@@ -205,7 +239,7 @@ class Stage1Model(nn.Module):
     @torch.no_grad()
     def reconstruct(self, td: TensorDictBase) -> TNTOutput:
         """The decoder's plan from the quantised token (what stage I learns to reproduce)."""
-        z_q = self.vq.codebook[self.assign(td)]
+        z_q = self.vq.code_vectors(self.assign(td))
         return self.decoder.decode(z_q, td)
 
 
@@ -273,7 +307,7 @@ def cluster_ids(model: Stage1Model, td: TensorDictBase, batch_size: int = 1024) 
 
 def codebook_stats(model: Stage1Model, codes: Tensor) -> dict[str, float]:
     """Perplexity and distinct codes of a set of ids, and the quantiser's live codes / restarts."""
-    perplexity, used = code_usage(codes, model.cfg.vq.n_codes)
+    perplexity, used = code_usage(codes, model.vq.n_codes)
     return {
         "perplexity": perplexity,
         "used_codes": used,
@@ -318,6 +352,7 @@ class PlannerPolicy(TensorDictModuleBase):
 
 __all__ = [
     "PLANNER_IN_KEYS",
+    "QUANTIZERS",
     "STAGE1_EXTRA_KEYS",
     "STAGE1_VARIANTS",
     "Planner",
@@ -328,4 +363,5 @@ __all__ = [
     "Stage2Model",
     "cluster_ids",
     "codebook_stats",
+    "make_quantizer",
 ]

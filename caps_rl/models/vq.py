@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Any
 
 import torch
 import torch.nn.functional as F
@@ -122,7 +123,39 @@ def kmeans(x: Tensor, k: int, iters: int, generator: torch.Generator) -> tuple[T
     return c, torch.bincount(assign, minlength=k).float()
 
 
-class VectorQuantizer(nn.Module):
+def recon_head(dim: int, hidden: int) -> nn.Sequential:
+    """The MLP that decodes a quantised code back to ``z`` (the ``recon`` loss term)."""
+    return nn.Sequential(nn.Linear(dim, hidden), nn.GELU(), nn.Linear(hidden, dim))
+
+
+class CodeUsage:
+    """What every quantiser reports (mixin): ``n_codes``, ``live_codes`` (codes used by a training
+    batch within the last ``live_window`` steps, from the ``unused_steps`` buffer) and the last
+    training batch's ``perplexity`` (the ``last_perplexity`` buffer)."""
+
+    cfg: Any
+    unused_steps: Tensor
+    last_perplexity: Tensor
+
+    @property
+    def live_window(self) -> int:
+        raise NotImplementedError
+
+    @property
+    def n_codes(self) -> int:
+        return self.cfg.n_codes
+
+    @property
+    def live_codes(self) -> int:
+        return int((self.unused_steps < self.live_window).sum().item())
+
+    @property
+    def perplexity(self) -> float:
+        """Perplexity of the last training batch's code usage."""
+        return float(self.last_perplexity.item())
+
+
+class VectorQuantizer(CodeUsage, nn.Module):
     """``z [B, d]`` -> nearest of K codes, with EMA updates, k-means init and dead-code restart."""
 
     def __init__(self, dim: int, cfg: VQConfig | None = None) -> None:
@@ -149,20 +182,13 @@ class VectorQuantizer(nn.Module):
         self.register_buffer("last_perplexity", torch.tensor(0.0))
         self.register_buffer("recent", torch.zeros(cfg.restart_buffer, dim))
         self.register_buffer("recent_count", torch.tensor(0))
-        self.decoder = nn.Sequential(
-            nn.Linear(dim, cfg.recon_hidden), nn.GELU(), nn.Linear(cfg.recon_hidden, dim)
-        )
+        self.decoder = recon_head(dim, cfg.recon_hidden)
 
     # stats ------------------------------------------------------------------------------------
     @property
-    def live_codes(self) -> int:
-        """Codes used by a training batch within the last ``dead_after`` steps."""
-        return int((self.unused_steps < self.cfg.dead_after).sum().item())
-
-    @property
-    def perplexity(self) -> float:
-        """Perplexity of the last training batch's code usage."""
-        return float(self.last_perplexity.item())
+    def live_window(self) -> int:
+        """A code unused this long is dead (restarted) and no longer live: ``dead_after``."""
+        return self.cfg.dead_after
 
     @property
     def restarts(self) -> int:
@@ -174,6 +200,10 @@ class VectorQuantizer(nn.Module):
         """Deterministic code ids ``[...]`` of ``z [..., d]``: no state changes, ties to the lower id."""
         flat = z.reshape(-1, self.dim).to(self.codebook.dtype)
         return _sq_distances(flat, self.codebook).argmin(-1).reshape(z.shape[:-1])
+
+    def code_vectors(self, codes: Tensor) -> Tensor:
+        """The code vectors ``[..., d]`` of code ids ``[...]`` (what the decoder sees)."""
+        return self.codebook[codes.long()]
 
     def forward(self, z: Tensor) -> VQOutput:
         if z.ndim != 2 or z.shape[1] != self.dim:
@@ -288,4 +318,12 @@ class VectorQuantizer(nn.Module):
         self.n_restarts += n_dead
 
 
-__all__ = ["VQConfig", "VQOutput", "VectorQuantizer", "code_usage", "kmeans"]
+__all__ = [
+    "CodeUsage",
+    "VQConfig",
+    "VQOutput",
+    "VectorQuantizer",
+    "code_usage",
+    "kmeans",
+    "recon_head",
+]

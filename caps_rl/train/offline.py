@@ -28,7 +28,7 @@ from typing import Any
 
 from omegaconf import MISSING, OmegaConf
 
-from caps_rl.config import ConfigError, ModelConfig, SamplerConfig
+from caps_rl.config import ConfigError, ModelConfig, SamplerConfig, check_codes
 from caps_rl.sim.perception import PERCEPTIONS, NoiseParams, noise_params, perception_kwargs
 
 COLLECT_SCHEMA = "collect_schema"
@@ -384,6 +384,16 @@ def validate_train_offline(cfg: TrainOfflineConfig) -> None:
                 raise ConfigError(f"{stage}.{name}", f"must be >= 0, got {getattr(sc, name)}")
     if cfg.sampler.num_clusters < 1:
         raise ConfigError("sampler.num_clusters", f"must be >= 1, got {cfg.sampler.num_clusters}")
+    from caps_rl.models.planner import QUANTIZERS
+
+    if cfg.model.quantizer not in QUANTIZERS:
+        raise ConfigError(
+            "model.quantizer",
+            f"unknown value {cfg.model.quantizer!r}; valid: {', '.join(QUANTIZERS)}",
+        )
+    if cfg.model.quantizer == "fsq" and cfg.sampler.name.startswith("caps"):
+        # the VQ's n_codes is set to sampler.num_clusters; an FSQ grid cannot be: it must match
+        check_codes(cfg.model, cfg.sampler.num_clusters, f"for sampler={cfg.sampler.name}")
     if cfg.sampler.alpha < 0 or cfg.sampler.beta < 0:
         raise ConfigError(
             "sampler.alpha",
@@ -416,6 +426,8 @@ def _model_configs(cfg: TrainOfflineConfig, variant: str | None):
             decoder=m.decoder,
             vq=replace(m.vq, n_codes=cfg.sampler.num_clusters),
             vq_weight=m.vq_weight,
+            quantizer=m.quantizer,
+            fsq=m.fsq,
         )
     return stage1_cfg, planner_cfg
 

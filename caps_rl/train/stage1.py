@@ -118,8 +118,8 @@ def relabel(
             batch_size=batch_size,
             progress=progress,
         )
-        label = label_stats(ids, model.cfg.vq.n_codes)
-    perplexity, used = code_usage(torch.as_tensor(ids).long(), model.cfg.vq.n_codes)
+        label = label_stats(ids, model.vq.n_codes)
+    perplexity, used = code_usage(torch.as_tensor(ids).long(), model.vq.n_codes)
     wall = time.perf_counter() - t0
     return {
         **label,

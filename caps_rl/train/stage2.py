@@ -148,9 +148,10 @@ def planner_config_from_dict(d: dict):
 
 
 def stage1_config_from_dict(d: dict):
-    """`Stage1Config` back from `dataclasses.asdict`."""
+    """`Stage1Config` back from `dataclasses.asdict` (one saved before FSQ: the VQ quantiser)."""
     from caps_rl.models.decoder import DecoderConfig
     from caps_rl.models.encoder import EncoderConfig
+    from caps_rl.models.fsq import FSQConfig
     from caps_rl.models.planner import Stage1Config
     from caps_rl.models.vq import VQConfig
 
@@ -163,6 +164,8 @@ def stage1_config_from_dict(d: dict):
         decoder=DecoderConfig(**dec),
         vq=VQConfig(**d["vq"]),
         vq_weight=d.get("vq_weight", 1.0),
+        quantizer=d.get("quantizer", "vq"),
+        fsq=FSQConfig(**d["fsq"]) if d.get("fsq") is not None else FSQConfig(),
     )
 
 

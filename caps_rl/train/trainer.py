@@ -211,6 +211,18 @@ def _fsync_dir(path: str) -> None:
             os.close(fd)
 
 
+def _frozen_models(old: Any, new: Any) -> tuple[Any, Any]:
+    """The ``model`` keys a resume compares: a run saved before FSQ existed has no ``quantizer`` (it
+    was ``vq``), and the FSQ settings count only when both runs use ``quantizer=fsq``."""
+    if not isinstance(old, Mapping) or not isinstance(new, Mapping):
+        return old, new
+    old, new = {"quantizer": "vq", **old}, dict(new)
+    if old["quantizer"] != "fsq" or new["quantizer"] != "fsq":
+        old.pop("fsq", None)
+        new.pop("fsq", None)
+    return old, new
+
+
 def _diff_frozen(old: Mapping, new: Mapping, prefix: str = "") -> str | None:
     """The first dotted key whose value differs between two nested config dicts."""
     for key in sorted(set(old) | set(new)):
@@ -421,6 +433,7 @@ class ContinualTrainer:
         saved = load_state(self.resume_from)
         old = {k: saved["config"].get(k) for k in FROZEN_KEYS}
         new = {k: as_dict(self.cfg)[k] for k in FROZEN_KEYS}
+        old["model"], new["model"] = _frozen_models(old["model"], new["model"])
         # what the learner sees is frozen too (a run saved before the perception track was
         # privileged); the noise parameters only matter, and only count, under noisy perception
         old["perception"] = saved["config"].get("perception", "privileged")
@@ -482,6 +495,8 @@ class ContinualTrainer:
                 decoder=m.decoder,
                 vq=m.vq,
                 vq_weight=m.vq_weight,
+                quantizer=m.quantizer,
+                fsq=m.fsq,
             )
             self.stage1_model = Stage1Model(s1).to(self.device)
             self.stage1_opt = make_optimizer(self.stage1_model, cfg.stage1)

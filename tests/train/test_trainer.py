@@ -140,6 +140,10 @@ def buffer_view(tr: ContinualTrainer) -> dict:
         ({"model": {"encoder": {"d_model": 0}}}, "model.encoder.d_model"),
         ({"model": {"decoder": {"bogus": 1}}}, "model.decoder.bogus"),
         ({"model": {"vq": {"n_codes": 16}}}, "model.vq.n_codes"),
+        ({"model": {"quantizer": "rvq"}}, "model.quantizer"),
+        ({"model": {"quantizer": "fsq", "fsq": {"levels": [4, 4]}}}, "model.fsq.levels"),
+        ({"model": {"fsq": {"levels": [4, 1]}}}, "model.fsq.levels"),
+        ({"model": {"fsq": {"live_window": 0}}}, "model.fsq.live_window"),
         ({"logger": {"mode": "cloud"}}, "logger.mode"),
         ({"resume": True}, "resume"),
         ({"perception": "lidar"}, "perception"),
@@ -312,6 +316,59 @@ def test_changed_frozen_key_on_resume_is_an_error(tmp_path):
         ContinualTrainer(tiny_cfg(tmp_path / "run", perception="noisy"))
     # the noise parameters of a privileged run are not used, so they are not frozen
     ContinualTrainer(tiny_cfg(tmp_path / "run", noise={"latency_frames": 2}))
+
+
+FSQ = {"model": {"quantizer": "fsq", "fsq": {"levels": [2, 4]}}}  # 8 codes = sampler.num_clusters
+
+
+def test_an_fsq_run_clusters_checkpoints_and_resumes(tmp_path):
+    from caps_rl.models import FiniteScalarQuantizer
+
+    tr = ContinualTrainer(tiny_cfg(tmp_path / "run", **FSQ))
+    assert isinstance(tr.stage1_model.vq, FiniteScalarQuantizer)
+    tr._open_run_dir()
+    for r in range(2):
+        fake_round(tr, r)
+    view = buffer_view(tr)
+    assert all(0 <= c < 8 for c in view["cluster_id"])  # every sample labelled by the FSQ grid
+    stats = tr.sampler_stats()["scalars"]
+    assert stats["sampler/unlabelled"] == 0 and stats["sampler/live_clusters"] >= 1
+    stage1 = {k: v.clone() for k, v in tr.stage1_model.state_dict().items()}
+    new = synthetic(6, episode=9)
+
+    tr2 = ContinualTrainer(tiny_cfg(tmp_path / "run", **FSQ))  # resumes
+    tr2._open_run_dir()
+    assert isinstance(tr2.stage1_model.vq, FiniteScalarQuantizer) and tr2.round == 2
+    assert buffer_view(tr2)["cluster_id"] == view["cluster_id"]
+    assert all(torch.equal(stage1[k], v) for k, v in tr2.stage1_model.state_dict().items())
+    assert tr2.label(new).tolist() == tr.label(new).tolist()
+    with pytest.raises(ConfigError, match="^model.quantizer"):  # the quantiser is frozen
+        ContinualTrainer(tiny_cfg(tmp_path / "run"))
+    with pytest.raises(ConfigError, match="^model.fsq.levels"):
+        ContinualTrainer(
+            tiny_cfg(
+                tmp_path / "run",
+                sampler={"num_clusters": 8},
+                model={"quantizer": "fsq", "fsq": {"levels": [4, 2]}},
+            )
+        )
+
+
+def test_a_run_saved_before_fsq_resumes_as_vq(tmp_path):
+    from caps_rl.train.trainer import STATE_FILE
+
+    tr = ContinualTrainer(tiny_cfg(tmp_path / "run"))
+    tr._open_run_dir()
+    fake_round(tr, 0)
+    state_file = Path(latest_checkpoint(str(tmp_path / "run"))) / STATE_FILE
+    st = torch.load(state_file, weights_only=True)
+    del st["config"]["model"]["quantizer"], st["config"]["model"]["fsq"]  # the old layout
+    torch.save(st, state_file)
+    tr2 = ContinualTrainer(tiny_cfg(tmp_path / "run"))
+    tr2._open_run_dir()
+    assert tr2.round == 1 and tr2.stage1_model.cfg.quantizer == "vq"
+    # the FSQ settings of a VQ run are not used, so they are not frozen
+    ContinualTrainer(tiny_cfg(tmp_path / "run", model={"fsq": {"levels": [8]}}))
 
 
 def test_a_noisy_run_collects_and_evaluates_under_its_noise(tmp_path, monkeypatch):

@@ -1,0 +1,34 @@
+"""scripts/continual_train.py on the TINY budget with the issue-12 options: the FSQ quantiser
+(`model.quantizer=fsq`) and selective capture (`collect.selective.enabled=true`)."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+import torch
+
+from caps_rl.train.trainer import load_state
+from runs import run_script
+
+pytestmark = pytest.mark.slow
+QUIET = ["collect.workers=0", "eval.every=0", "logger.mode=disabled"]
+
+
+def test_tiny_fsq_run_clusters_the_buffer(tmp_path):
+    run_dir = tmp_path / "run"
+    res = run_script(run_dir, "rounds=2", *QUIET, "model.quantizer=fsq", "model.fsq.levels=[2,4]")
+    assert res.returncode == 0, res.stderr[-3000:]
+    summary = json.loads((run_dir / "summary.json").read_text())
+    assert summary["rounds"] == 2 and [h["round"] for h in summary["history"]] == [0, 1]
+    assert summary["clusters_used"] >= 1 and summary["num_clusters"] == 8
+    st = load_state(str(run_dir / "checkpoints" / "round_0001"))
+    assert st["config"]["model"]["quantizer"] == "fsq"
+    ids = st["cluster_ids"].long()
+    assert len(ids) == summary["buffer_size"] > 0
+    assert int(ids.min()) >= 0 and int(ids.max()) < 8  # every stored sample has an FSQ code
+    stage1 = torch.load(run_dir / "models" / "round_0001" / "stage1.pt", weights_only=True)
+    assert stage1["stage1_cfg"]["quantizer"] == "fsq"
+    assert not any(k.startswith("vq.codebook") for k in stage1["stage1"])
+    h = summary["history"][-1]
+    assert h["stage1_perplexity"] is not None and h["stage1_perplexity"] >= 1.0
