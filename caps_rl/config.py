@@ -72,6 +72,24 @@ class BetaConfig:
     min: float = 0.0  # floor of linear / exponential
 
 
+SELECTIVE_LABELERS = ("auto", "sampler")
+
+
+@dataclass
+class SelectiveConfig:
+    """Selective capture (``caps_rl.data.selective``): a new sample of cluster c is kept with
+    probability clamp(target_share / share_c, min_keep, 1), share_c = c's share of the buffer."""
+
+    enabled: bool = False
+    target_share: float = 0.05  # clusters under this share of the buffer keep every new sample
+    min_keep: float = 0.1  # the keep probability never falls below this
+    # where the cluster ids come from: auto = the sampler's own (caps*: stage I codes, endpoint /
+    # anchor: k-means), and for a sampler without any (uniform, per) a CAPS stage I fitted for
+    # capture only (its ids go into the buffer, the sampler ignores them); sampler = only the
+    # sampler's own (uniform / per: a config error)
+    labeler: str = "auto"
+
+
 @dataclass
 class CollectConfig:
     """Closed-loop DAgger collection on ``train_mix``."""
@@ -90,6 +108,7 @@ class CollectConfig:
         None  # cap on the scenarios' time limits [s] (smoke runs); null: theirs
     )
     beta: BetaConfig = field(default_factory=BetaConfig)
+    selective: SelectiveConfig = field(default_factory=SelectiveConfig)
 
 
 @dataclass
@@ -389,6 +408,12 @@ def validate(cfg: TrainConfig) -> None:
     _number("collect.beta.decay", b.decay, 0.0, 1.0)
     _number("collect.beta.decay_rounds", b.decay_rounds, 1, integer=True)
     _number("collect.beta.min", b.min, 0.0, 1.0)
+    sel = c.selective
+    if not isinstance(sel.enabled, bool):
+        raise ConfigError("collect.selective.enabled", f"must be a bool, got {sel.enabled!r}")
+    _number("collect.selective.target_share", sel.target_share, 0.0, 1.0, lo_open=True)
+    _number("collect.selective.min_keep", sel.min_keep, 0.0, 1.0)
+    _choice("collect.selective.labeler", sel.labeler, SELECTIVE_LABELERS)
 
     _number("buffer.capacity", cfg.buffer.capacity, 1, integer=True)
 
@@ -417,6 +442,15 @@ def validate(cfg: TrainConfig) -> None:
     _choice("model.quantizer", m.quantizer, QUANTIZERS)
     if s.name.startswith("caps"):
         check_codes(m, s.num_clusters, f"for sampler={s.name}")
+    if sel.enabled and not sampler_has_clusters(s.name):
+        if sel.labeler == "sampler":
+            raise ConfigError(
+                "collect.selective.labeler",
+                f"sampler={s.name} has no cluster ids for selective capture to thin by; use "
+                "collect.selective.labeler=auto (a CAPS stage I labels the buffer) or a "
+                "clustering sampler",
+            )
+        check_codes(m, s.num_clusters, f"for collect.selective with sampler={s.name}")
 
     _number("model.vq_weight", cfg.model.vq_weight, 0.0)
 
@@ -451,6 +485,14 @@ def validate(cfg: TrainConfig) -> None:
     _number("logger.table_clusters", lg.table_clusters, 0, integer=True)
 
     check_resume(cfg)
+
+
+def sampler_has_clusters(name: str) -> bool:
+    """Whether sampler ``name`` labels the buffer itself (caps*: stage I codes, endpoint / anchor:
+    k-means); uniform and per do not."""
+    from caps_rl.clustering.registry import STRATEGIES
+
+    return STRATEGIES[name][0] is not None
 
 
 def check_codes(m: ModelConfig, num_clusters: int, why: str) -> None:
@@ -535,6 +577,7 @@ __all__ = [
     "LoggerConfig",
     "ModelConfig",
     "SamplerConfig",
+    "SelectiveConfig",
     "Stage1Params",
     "Stage2Params",
     "TrainConfig",

@@ -60,9 +60,18 @@ collect:
     decay: 0.5
     decay_rounds: 4
     min: 0.0
+  # selective capture (caps_rl/data/selective.py): a new sample of cluster c enters the buffer with
+  # probability clamp(target_share / share_c, min_keep, 1), share_c = c's share of the buffer now;
+  # round 0 (no clusters yet) keeps everything. Draws are a function of (seed, episode, step).
+  selective:
+    enabled: false
+    target_share: 0.05  # clusters under this share of the buffer keep every new sample
+    min_keep: 0.1       # the keep probability of a dominant cluster never falls below this
+    labeler: auto       # auto: the sampler's cluster ids, or (uniform, per) a CAPS stage I fitted
+                        # for capture only; sampler: the sampler's own ids only (uniform/per: error)
 
 buffer:
-  capacity: 100000
+  capacity: 100000    # [samples] when full, the writer overwrites the oldest slot (round robin)
 
 sampler:
   name: caps          # caps | caps_no_agents | caps_no_agents_map | uniform | endpoint | anchor | per

@@ -5,7 +5,8 @@ A round r (DESIGN section 1):
    the expert driving an episode with probability beta_r and the learned planner otherwise; every
    state labelled with the expert's plan, hindsight futures filled at episode end. Each new episode
    gets its cluster ids from the current clusterer at once, then goes into the buffer (non-finite
-   samples refused and counted).
+   samples refused and counted); with ``collect.selective.enabled`` the samples of clusters that
+   already fill the buffer are thinned first (``caps_rl.data.selective``).
 2. **stage I** every ``stage1.every`` rounds (always in round 0): warm-started re-fit of the stage I
    model (or the k-means of a trajectory baseline), then the whole buffer re-clustered and the
    sampler updated.
@@ -488,9 +489,14 @@ class ContinualTrainer:
         self.strategy = _make_strategy(cfg)
         self.stage1_model = None
         self.stage1_opt = None
-        if self.strategy.needs_stage1:
+        sel = cfg.collect.selective
+        self.capture = sel if sel.enabled else None  # selective capture's settings, or None
+        self._capture_stats = None  # CaptureStats of the round being collected
+        # a sampler without cluster ids of its own gets a CAPS stage I for selective capture only
+        self.capture_stage1 = self.capture is not None and self.strategy.labels is None
+        if self.strategy.needs_stage1 or self.capture_stage1:
             s1 = Stage1Config.variant(
-                self.strategy.stage1_variant,
+                self.strategy.stage1_variant or "caps",
                 encoder=replace(m.encoder, use_future=True),
                 decoder=m.decoder,
                 vq=m.vq,
@@ -509,8 +515,9 @@ class ContinualTrainer:
 
     @property
     def has_stage1(self) -> bool:
-        """Whether this sampler has a stage I (VQ re-fit or k-means) that clusters the buffer."""
-        return self.strategy.labels is not None
+        """Whether this run has a stage I (VQ re-fit or k-means) that clusters the buffer: the
+        sampler's own, or the one selective capture fits for a sampler without clusters."""
+        return self.strategy.labels is not None or self.stage1_model is not None
 
     def _open_run_dir(self) -> None:
         """Create (fresh run) or rebuild (resume) everything on disk; the first write of the run."""
@@ -738,7 +745,42 @@ class ContinualTrainer:
     # ------------------------------------------------------------------ labelling
     def label(self, samples: TensorDictBase) -> torch.Tensor:
         """Cluster ids (int16 [B]) of new samples from the current clusterer; -1 before its first fit."""
+        if self.capture_stage1 and self.stage1_fitted:  # the capture-only stage I's codes
+            from caps_rl.clustering.caps import VQClusterer
+
+            bs = self.cfg.stage1.relabel_batch_size
+            return VQClusterer(self.stage1_model, batch_size=bs).assign(samples)
         return self.strategy.label(samples)
+
+    def _capture(
+        self, samples: TensorDictBase, ids: torch.Tensor, ok: torch.Tensor
+    ) -> torch.Tensor:
+        """Selective capture of labelled new samples: bool [B], False for the samples it drops.
+
+        Only finite samples are offered (the others stay for ``add_samples`` to refuse and count);
+        the shares are the buffer's as it stands, the draws a function of (seed, episode, step).
+        """
+        from caps_rl.data.buffer import stored_column
+        from caps_rl.data.selective import keep_draws, keep_probability
+
+        sel = self.capture
+        stored = (
+            stored_column(self.rb, "cluster_id").long()
+            if len(self.rb)
+            else torch.zeros(0, dtype=torch.long)
+        )
+        counts = torch.bincount(stored[stored >= 0], minlength=self.cfg.sampler.num_clusters)
+        offered = ids[ok]
+        p = keep_probability(offered, counts, sel.target_share, sel.min_keep)
+        u = keep_draws(
+            self.cfg.seed, samples.get(("meta", "episode"))[ok], samples.get(("meta", "step"))[ok]
+        )
+        kept = u < p
+        if self._capture_stats is not None:
+            self._capture_stats.add(offered, kept, p)
+        keep = torch.ones(samples.batch_size[0], dtype=torch.bool)
+        keep[ok] = kept
+        return keep
 
     def insert(self, samples: TensorDictBase) -> tuple[int, int]:
         """Label and add samples [B] to the buffer; (added, refused) (non-finite ones are refused)."""
@@ -750,6 +792,12 @@ class ContinualTrainer:
         if bool(ok.any()):
             ids[ok] = self.label(samples[ok])
         samples.set("cluster_id", ids)
+        if self.capture is not None:
+            keep = self._capture(samples, ids, ok)
+            if not bool(keep.any()):
+                return 0, 0  # the whole episode thinned away (it held no non-finite sample)
+            if not bool(keep.all()):
+                samples = samples[keep]
         check_free_space(
             os.path.join(self.run_dir, "buffer") if len(self.rb) else self.run_dir,
             samples.bytes(),
@@ -801,8 +849,10 @@ class ContinualTrainer:
         the workers finish them), so the same samples land in the same slots for any number of
         workers and any timing."""
         from caps_rl.data.collect import CollectStats, in_episode_order
+        from caps_rl.data.selective import CaptureStats
 
         cfg = self.cfg
+        self._capture_stats = CaptureStats() if self.capture is not None else None
         beta = beta_at(cfg.collect.beta, r)
         specs = round_specs(cfg.seed, r, cfg.collect.episodes_per_round)
         ids = [r * EPISODE_STRIDE + i for i in range(len(specs))]
@@ -838,6 +888,10 @@ class ContinualTrainer:
                 "collect/steps_per_s": d["samples_per_s"],  # one env step = one replan = one sample
             }
         )
+        if self._capture_stats is not None:
+            out.update(
+                {f"collect/selective/{k}": v for k, v in self._capture_stats.as_dict().items()}
+            )
         for e in stats.errors[:5]:
             self.print(f"[round {r}] collect: {e}")
         return out
@@ -919,8 +973,16 @@ class ContinualTrainer:
             scalars["sampler/effective_sample_size"] = float(stats["effective_sample_size"])
             scalars["sampler/ess_fraction"] = float(stats["ess_fraction"])
             scalars["sampler/max_cluster_probability"] = float(stats["max_cluster_probability"])
+        from caps_rl.data.selective import buffer_composition
+
+        families = stored_column(self.rb, ("meta", "family")) if len(self.rb) else None
+        composition = buffer_composition(ids, families)
+        for name, value in composition.items():  # what selective capture is meant to raise
+            if value is not None:
+                scalars[f"sampler/{name}"] = float(value)
         return {
             "scalars": scalars,
+            "composition": composition,
             "counts": counts,
             "probs": cs["probs"],
             "weights": cs["weights"],
@@ -1032,6 +1094,14 @@ class ContinualTrainer:
             collect_sps=float(m["collect/samples_per_s"]),
             expert_share=float(m["collect/expert_share"]),
         )
+        if self._capture_stats is not None:
+            cs = self._capture_stats
+            rec.update(
+                selective_offered=cs.offered,
+                selective_kept=cs.kept,
+                selective_kept_fraction=cs.kept_fraction,
+                selective_thinned=cs.thinned(),  # cluster id -> [offered, kept], thinned ones
+            )
         if r % cfg.stage1.every == 0 and self.has_stage1:
             self._phase(r, "stage1")
             m = self.stage1(r)
@@ -1058,6 +1128,8 @@ class ContinualTrainer:
         labelled = int(st["counts"].sum())
         rec["largest_cluster_share"] = float(st["counts"].max() / labelled) if labelled else None
         rec["max_cluster_probability"] = float(st["probs"].max()) if len(st["probs"]) else None
+        rec["buffer_cluster_entropy"] = st["composition"]["cluster_entropy"]
+        rec["buffer_rare_share"] = st["composition"]["rare_share"]
         lap("sampler_log")
         self._phase(r, "stage2")
         m = self.stage2(r)
@@ -1239,6 +1311,7 @@ class ContinualTrainer:
             "num_clusters": self.cfg.sampler.num_clusters,
             "sampler": self.cfg.sampler.name,
             "history": plain(self.history),
+            "selective": self._selective_summary(),
             "final_eval": self.final_eval,
             "wandb_mode": self._wandb_mode,
             "wandb_run_id": self.run_id,
@@ -1248,6 +1321,24 @@ class ContinualTrainer:
         }
         _write_json(os.path.join(self.run_dir, "summary.json"), out)
         return out
+
+    def _selective_summary(self) -> dict | None:
+        """Selective capture over the run's rounds (offered, kept) and the buffer it left; None
+        when the run does not use it."""
+        if self.capture is None:
+            return None
+        offered = sum(int(h.get("selective_offered", 0)) for h in self.history)
+        kept = sum(int(h.get("selective_kept", 0)) for h in self.history)
+        last = self.history[-1] if self.history else {}
+        return {
+            "target_share": self.capture.target_share,
+            "min_keep": self.capture.min_keep,
+            "offered": offered,
+            "kept": kept,
+            "kept_fraction": kept / offered if offered else 1.0,
+            "buffer_cluster_entropy": last.get("buffer_cluster_entropy"),
+            "buffer_rare_share": last.get("buffer_rare_share"),
+        }
 
     @staticmethod
     def format_summary(s: Mapping) -> str:
@@ -1269,6 +1360,16 @@ class ContinualTrainer:
             f"({s['overwritten']} overwritten), {s['refused']} refused (non-finite), "
             f"{s['dropped_episodes']} episodes dropped; clusters used: {s['clusters_used']}/{s['num_clusters']}"
         )
+        if s.get("selective"):
+            sc = s["selective"]
+            ent, rare = sc["buffer_cluster_entropy"], sc["buffer_rare_share"]
+            lines.append(
+                f"selective capture (target share {sc['target_share']}, min keep "
+                f"{sc['min_keep']}): kept {sc['kept']} of {sc['offered']} samples offered "
+                f"({100 * sc['kept_fraction']:.1f}%); buffer cluster entropy "
+                f"{'-' if ent is None else f'{ent:.2f}'} nats, rare-family share "
+                f"{'-' if rare is None else f'{100 * rare:.1f}%'}"
+            )
         if s.get("final_eval"):
             fe = s["final_eval"]
             suite = fe.get("suite", "bench220")

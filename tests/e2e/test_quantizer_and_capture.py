@@ -32,3 +32,34 @@ def test_tiny_fsq_run_clusters_the_buffer(tmp_path):
     assert not any(k.startswith("vq.codebook") for k in stage1["stage1"])
     h = summary["history"][-1]
     assert h["stage1_perplexity"] is not None and h["stage1_perplexity"] >= 1.0
+
+
+def test_tiny_selective_capture_run_with_a_uniform_sampler(tmp_path):
+    """uniform has no clusters of its own: a CAPS stage I is fitted for capture only."""
+    run_dir = tmp_path / "run"
+    res = run_script(
+        run_dir,
+        "rounds=2",
+        *QUIET,
+        "sampler.name=uniform",
+        "collect.selective.enabled=true",
+        "collect.selective.target_share=0.05",
+        "collect.selective.min_keep=0.1",
+    )
+    assert res.returncode == 0, res.stderr[-3000:]
+    summary = json.loads((run_dir / "summary.json").read_text())
+    first, second = summary["history"]
+    assert first["selective_offered"] == first["selective_kept"] == first["samples"] > 0
+    assert second["selective_offered"] > 0 and second["selective_kept"] == second["samples"]
+    assert second["selective_kept"] <= second["selective_offered"]
+    assert 0.0 < second["selective_kept_fraction"] <= 1.0
+    for h in (first, second):
+        assert h["buffer_cluster_entropy"] is not None and h["buffer_cluster_entropy"] >= 0.0
+        assert 0.0 <= h["buffer_rare_share"] <= 1.0
+    sel = summary["selective"]
+    assert sel["offered"] == first["selective_offered"] + second["selective_offered"]
+    assert sel["kept"] == summary["samples_written"]
+    assert "selective capture (target share 0.05" in res.stdout
+    st = load_state(str(run_dir / "checkpoints" / "round_0001"))
+    assert int(st["cluster_ids"].min()) >= 0  # the capture stage I labelled every sample
+    assert (run_dir / "models" / "round_0001" / "stage1.pt").is_file()

@@ -11,6 +11,7 @@ import copy
 import importlib.util
 import os
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 import pytest
@@ -144,6 +145,24 @@ def buffer_view(tr: ContinualTrainer) -> dict:
         ({"model": {"quantizer": "fsq", "fsq": {"levels": [4, 4]}}}, "model.fsq.levels"),
         ({"model": {"fsq": {"levels": [4, 1]}}}, "model.fsq.levels"),
         ({"model": {"fsq": {"live_window": 0}}}, "model.fsq.live_window"),
+        ({"collect": {"selective": {"target_share": 0.0}}}, "collect.selective.target_share"),
+        ({"collect": {"selective": {"min_keep": 1.5}}}, "collect.selective.min_keep"),
+        ({"collect": {"selective": {"labeler": "oracle"}}}, "collect.selective.labeler"),
+        (
+            {
+                "sampler": {"name": "uniform"},
+                "collect": {"selective": {"enabled": True, "labeler": "sampler"}},
+            },
+            "collect.selective.labeler",
+        ),
+        (
+            {
+                "sampler": {"name": "per"},
+                "collect": {"selective": {"enabled": True}},
+                "model": {"quantizer": "fsq", "fsq": {"levels": [4, 4]}},
+            },
+            "model.fsq.levels",
+        ),
         ({"logger": {"mode": "cloud"}}, "logger.mode"),
         ({"resume": True}, "resume"),
         ({"perception": "lidar"}, "perception"),
@@ -369,6 +388,74 @@ def test_a_run_saved_before_fsq_resumes_as_vq(tmp_path):
     assert tr2.round == 1 and tr2.stage1_model.cfg.quantizer == "vq"
     # the FSQ settings of a VQ run are not used, so they are not frozen
     ContinualTrainer(tiny_cfg(tmp_path / "run", model={"fsq": {"levels": [8]}}))
+
+
+SELECTIVE = {"collect": {"selective": {"enabled": True, "target_share": 0.05, "min_keep": 0.1}}}
+
+
+def capture_round(tr: ContinualTrainer, r: int, n: int = 40):
+    """fake_round with selective capture's per-round stats (what collect() sets up)."""
+    from caps_rl.data.selective import CaptureStats
+
+    tr._capture_stats = CaptureStats()
+    fake_round(tr, r, n=n)
+    return tr._capture_stats
+
+
+@pytest.mark.parametrize("sampler", ["caps", "endpoint", "uniform", "per"])
+def test_selective_capture_keeps_what_its_rule_says(tmp_path, sampler):
+    from caps_rl.data.buffer import stored_column
+    from caps_rl.data.selective import keep_draws, keep_probability
+
+    over = {
+        **SELECTIVE,
+        "sampler": {"name": sampler, "num_clusters": 8},
+        "buffer": {"capacity": 200},
+    }
+    tr = ContinualTrainer(tiny_cfg(tmp_path / "run", **over))
+    assert tr.has_stage1 and (tr.stage1_model is not None) == (sampler != "endpoint")
+    tr._open_run_dir()
+    first = capture_round(tr, 0)
+    assert first.offered == first.kept == 40  # round 0: no clusters yet, everything kept
+    ids = stored_column(tr.rb, "cluster_id").long()
+    assert int(ids.min()) >= 0  # stage I (or k-means) labelled the buffer, whatever the sampler
+    counts = torch.bincount(ids, minlength=8)
+    new = synthetic(40, episode=1000)
+    labels = tr.label(new).long()
+    assert int(labels.min()) >= 0
+    p = keep_probability(labels, counts, 0.05, 0.1)
+    expected = keep_draws(0, new.get(("meta", "episode")), new.get(("meta", "step"))) < p
+    second = capture_round(tr, 1)
+    steps = tr.rb.storage.get(torch.arange(40, len(tr.rb))).get(("meta", "step"))
+    assert steps.tolist() == torch.nonzero(expected).reshape(-1).tolist()  # exactly the rule's
+    assert second.offered == 40 and second.kept == int(expected.sum()) < 40
+    share = counts[labels] / counts.sum()
+    assert bool(expected[share < 0.05].all())  # clusters under the target keep every sample
+    assert tr.samples_written == 40 + second.kept
+    # an episode of a cluster the buffer is full of, at a tiny floor, can be thinned away entirely
+    tr.capture = replace(tr.capture, target_share=1e-6, min_keep=0.0)
+    assert (
+        tr.insert(synthetic(5, episode=2000)) == (0, 0) and tr.samples_written == 40 + second.kept
+    )
+    scalars = tr.sampler_stats()["scalars"]
+    assert scalars["sampler/cluster_entropy"] >= 0.0 and "sampler/rare_share" in scalars
+
+
+def test_selective_capture_is_the_same_in_a_resumed_run(tmp_path):
+    a = ContinualTrainer(tiny_cfg(tmp_path / "a", **SELECTIVE))
+    a._open_run_dir()
+    kept_a = [capture_round(a, r).kept for r in range(3)]
+    b = ContinualTrainer(tiny_cfg(tmp_path / "b", **SELECTIVE))
+    b._open_run_dir()
+    kept_b = [capture_round(b, r).kept for r in range(2)]
+    del b
+    b2 = ContinualTrainer(tiny_cfg(tmp_path / "b", **SELECTIVE))  # resumes after round 1
+    b2._open_run_dir()
+    assert b2.round == 2
+    kept_b.append(capture_round(b2, 2).kept)
+    assert kept_a == kept_b and kept_a[0] == 40 and kept_a[2] < 40
+    assert buffer_view(a)["pairs"] == buffer_view(b2)["pairs"]  # the same samples, same slots
+    assert buffer_view(a)["cluster_id"] == buffer_view(b2)["cluster_id"]
 
 
 def test_a_noisy_run_collects_and_evaluates_under_its_noise(tmp_path, monkeypatch):
