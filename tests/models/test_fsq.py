@@ -199,3 +199,15 @@ def test_vq_has_the_same_code_vector_interface():
     vq = VectorQuantizer(DIM, VQConfig(n_codes=8))
     codes = torch.tensor([0, 3, 7])
     assert vq.n_codes == 8 and torch.equal(vq.code_vectors(codes), vq.codebook[codes])
+
+
+def test_the_keyframe_probe_embeds_with_fsq():
+    from caps_rl.eval.probe import embed_scenes
+
+    model = Stage1Model(tiny_stage1_config(fsq_levels=(2, 4)))
+    scenes = synthetic_scenes(9, seed=4)
+    z_e, codes, z_q = embed_scenes(model, scenes, batch_size=4)
+    assert z_e.shape == z_q.shape == (9, model.cfg.encoder.d_model) and codes.shape == (9,)
+    assert codes.tolist() == cluster_ids(model, scenes).tolist()
+    ref = model.vq.code_vectors(torch.as_tensor(codes)).detach().numpy()
+    assert abs(z_q - ref).max() < 1e-6  # the probe's quantised signal is the grid vector
