@@ -60,6 +60,7 @@ from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torchrl.collectors import MultiAsyncCollector
 from torchrl.data import Categorical, Unbounded
+from torchrl.envs import SerialEnv
 
 from caps_rl.models.planner import PLANNER_IN_KEYS, Planner
 from caps_rl.sim.env import DrivingEnv
@@ -262,6 +263,10 @@ class CollectEnv(DrivingEnv):
         self.job: Job | None = None
         self._failed = False
 
+    def _idle_sleep(self) -> None:
+        if self.drain_sleep_s > 0:  # 0 in a worker's batch of envs (`WorkerEnvs` sleeps for all)
+            time.sleep(self.drain_sleep_s)
+
     def _job_spec(self, rng):
         return self.job.spec
 
@@ -297,7 +302,7 @@ class CollectEnv(DrivingEnv):
             self.job = self.jobs.get_nowait()
         except queue_lib.Empty:
             self.job = None
-            time.sleep(self.drain_sleep_s)
+            self._idle_sleep()
             return self._blank(DRAIN_EPISODE, error=False, done=False, step=False)
         self._failed = False
         try:
@@ -315,7 +320,7 @@ class CollectEnv(DrivingEnv):
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         if self.job is None:
-            time.sleep(self.drain_sleep_s)
+            self._idle_sleep()
             return self._blank(DRAIN_EPISODE, error=False, done=True, step=True)
         if self._failed:
             return self._blank(self.job.episode, error=True, done=True, step=True)
@@ -336,18 +341,41 @@ def make_collect_env(jobs: Any, worker: int = 0, **env_kwargs: Any) -> CollectEn
 
 def make_worker_env(jobs: Any, worker: int = 0, envs: int = 1, **env_kwargs: Any):
     """The env(s) of worker `worker`: one `CollectEnv`, or `envs` of them stepped together in a
-    TorchRL `SerialEnv` (batch [envs]), so the learner's plans run as one batch. Each env takes its
-    own jobs from the queue and carries its own id (`worker * envs + e`) in `WORKER_KEY`."""
+    `WorkerEnvs` (a TorchRL `SerialEnv`, batch [envs]), so the learner's plans run as one batch.
+    Each env takes its own jobs from the queue and carries its own id (`worker * envs + e`) in
+    `WORKER_KEY`."""
     if envs == 1:
         return make_collect_env(jobs, worker=worker, **env_kwargs)
-    from torchrl.envs import SerialEnv
-
     worker_init()
+    sleep_s = float(env_kwargs.pop("drain_sleep_s", DRAIN_SLEEP_S))
     fns = [
-        functools.partial(CollectEnv, jobs, worker=worker * envs + e, **env_kwargs)
+        functools.partial(
+            CollectEnv, jobs, worker=worker * envs + e, drain_sleep_s=0.0, **env_kwargs
+        )
         for e in range(envs)
     ]
-    return SerialEnv(envs, fns)
+    return WorkerEnvs(envs, fns, drain_sleep_s=sleep_s)
+
+
+class WorkerEnvs(SerialEnv):
+    """The `CollectEnv`s of one worker, stepped in lock-step. An env with no job left must not sleep
+    on its own: the others of the batch still drive their episodes and would wait for it at every
+    step (the end of a round ran several times slower). So the envs never sleep and the batch
+    sleeps `drain_sleep_s` per step (not again in the resets of its idle envs) only once all of them
+    are idle."""
+
+    def __init__(self, *args: Any, drain_sleep_s: float = DRAIN_SLEEP_S, **kwargs: Any):
+        super().__init__(*args, **kwargs)
+        self.__dict__["_drain_sleep_s"] = float(drain_sleep_s)
+
+    def _idle(self) -> bool:
+        return all(env.job is None for env in self._envs)
+
+    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        out = super()._step(tensordict)
+        if self._idle():
+            time.sleep(self._drain_sleep_s)
+        return out
 
 
 # --- episode assembly ------------------------------------------------------------------------------
@@ -935,5 +963,6 @@ __all__ = [
     "iter_episodes",
     "make_collect_env",
     "make_worker_env",
+    "WorkerEnvs",
     "make_policy",
 ]

@@ -277,3 +277,33 @@ def test_several_envs_per_worker_collect_the_same_episodes_as_one():
             assert torch.equal(one[e].samples[key], two[e].samples[key]), (e, key)
     learner = collect(2, beta=0.0)
     assert not any(bool(r.samples["expert_driven"].any()) for r in learner.values())
+
+
+def test_an_idle_env_of_a_worker_never_sleeps_while_another_drives(monkeypatch):
+    """The envs of one worker step in lock-step: the one whose queue ran dry must not sleep while
+    its sibling still drives an episode (every step of that episode would wait for it); the batch
+    sleeps once all of them are idle, once per frame."""
+    import time
+
+    from caps_rl.data.collect import Job, _JobList, make_worker_env
+
+    env = make_worker_env(
+        _JobList([Job(0, ScenarioSpec("cruise", 0))]), envs=2, max_episode_s=SHORT_S
+    )
+    sleeps: list[tuple[float, bool]] = []
+    monkeypatch.setattr(
+        time, "sleep", lambda s: sleeps.append((s, any(e.job is not None for e in env._envs)))
+    )
+    td = env.reset()
+    assert td["meta", "episode"].tolist() == [0, -1]  # env 0 took the job, env 1 found none
+    frames, driving = 0, 0
+    for _ in range(12):
+        driving += int(env._envs[0].job is not None)
+        td["action"] = td["expert_plan"]
+        td = env.step_and_maybe_reset(td)[1]
+        frames += 1
+    assert driving == round(SHORT_S / 0.2)  # the episode ran its 8 frames, then the queue was dry
+    assert sleeps, "an idle batch sleeps instead of spinning"
+    assert not any(busy for _, busy in sleeps), "a sleep while an env was still driving"
+    assert all(s > 0 for s, _ in sleeps) and len(sleeps) <= frames - driving + 1
+    env.close()
