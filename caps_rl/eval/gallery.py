@@ -141,22 +141,6 @@ def gallery_html(cards: Sequence[ClusterCard], title: str, facts: Sequence[str] 
 # ----------------------------------------------------------------------------- from a run
 
 
-def _checkpoint_dir(run_dir: str, round_idx: int | None) -> str:
-    from caps_rl.checkpoint import CheckpointError
-    from caps_rl.config import CHECKPOINT_MARKER, latest_checkpoint
-
-    if round_idx is None:
-        ck = latest_checkpoint(run_dir)
-        if ck is None:
-            raise CheckpointError(run_dir, "run", "no complete checkpoint (checkpoints/round_*)")
-        return ck
-    ck = os.path.join(run_dir, "checkpoints", f"round_{int(round_idx):04d}")
-    if not os.path.isfile(os.path.join(ck, CHECKPOINT_MARKER)):
-        have = sorted(os.listdir(os.path.join(run_dir, "checkpoints")))
-        raise CheckpointError(ck, "round checkpoint", f"not there or incomplete (have: {have})")
-    return ck
-
-
 def _sampler_of(cfg, ck: str, buffer_len: int):
     """The run's sampler with its saved state (None where it has no per-cluster stats)."""
     from caps_rl.checkpoint import reading
@@ -179,54 +163,20 @@ def cluster_gallery(
 ) -> dict:
     """Write the gallery of ``run_dir`` (default ``<run_dir>/clusters_round_XXXX.html``); returns
     ``{"html": path, "round": r, "clusters": [(id, count), ...]}``."""
-    import torch
-
-    from caps_rl.config import to_config
+    from caps_rl.data.run_buffer import open_run_buffer
     from caps_rl.logging import render_scene
     from caps_rl.sim.scenarios import FAMILIES
-    from caps_rl.train.trainer import (
-        cluster_stats,
-        load_state,
-        pick_examples,
-        plans_of,
-        round_logs,
-    )
+    from caps_rl.train.trainer import cluster_stats, pick_examples, plans_of
 
-    run_dir = os.path.abspath(run_dir)
-    ck = _checkpoint_dir(run_dir, round_idx)
-    st = load_state(ck)
-    cfg = to_config({**dict(st["config"]), "run_dir": run_dir, "resume": None})
-    n = int(st["buffer_len"])
-    ids = st["cluster_ids"].long()[:n]
-    r = int(st["round"]) - 1
-    # which round log holds the sample now in each slot (later rounds overwrite earlier ones)
-    where_log = np.full(n, -1, dtype=np.int64)
-    where_row = np.zeros(n, dtype=np.int64)
-    logs = []
-    for _folder, slots, samples in round_logs(run_dir, st, cfg.buffer.capacity, ck):
-        if samples is None:
-            continue
-        s = slots.numpy()
-        keep = s < n
-        where_log[s[keep]] = len(logs)
-        where_row[s[keep]] = np.flatnonzero(keep)
-        logs.append(samples)
-    family = np.full(n, -1, dtype=np.int64)
-    critical = np.zeros(n, dtype=bool)
-    for li, samples in enumerate(logs):
-        sel = where_log == li
-        rows = torch.from_numpy(where_row[sel])
-        family[sel] = samples.get(("meta", "family"))[rows].numpy()
-        critical[sel] = samples.get(("meta", "critical"))[rows].numpy()
-
-    def scene(slot: int):
-        return logs[where_log[slot]][int(where_row[slot])].clone()
-
-    stats = cluster_stats(ids, cfg.sampler.num_clusters, _sampler_of(cfg, ck, n))
+    buf = open_run_buffer(run_dir, round_idx)
+    run_dir, cfg, ids, r = buf.run_dir, buf.config, buf.cluster_ids, buf.round
+    family = buf.column(("meta", "family")).numpy()
+    critical = buf.column(("meta", "critical"), fill=0).numpy().astype(bool)
+    stats = cluster_stats(ids, cfg.sampler.num_clusters, _sampler_of(cfg, buf.checkpoint, buf.n))
     counts = stats["counts"]
     live = [int(c) for c in np.argsort(-counts, kind="stable") if counts[c] > 0]
     picks = pick_examples(ids, live, examples)
-    scenes = {c: [scene(int(s)) for s in picks[c]] for c in picks}
+    scenes = {c: [buf.sample(int(s)) for s in picks[c]] for c in picks}
     learner = {}
     planner_file = os.path.join(run_dir, "models", f"round_{r:04d}", "planner.pt")
     if plans and os.path.isfile(planner_file):
@@ -267,7 +217,7 @@ def cluster_gallery(
         f"run {run_dir}",
         f"round {r}",
         f"sampler {cfg.sampler.name}",
-        f"buffer {n} samples ({int((ids < 0).sum())} unlabelled)",
+        f"buffer {buf.n} samples ({int((ids < 0).sum())} unlabelled)",
         f"{len(live)} live clusters of {cfg.sampler.num_clusters}",
         f"perplexity {perplexity:.1f}",
     ]

@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from caps_rl.train.trainer import load_state
-from runs import run_script
+from runs import run_script, run_tool
 
 pytestmark = pytest.mark.slow
 QUIET = ["collect.workers=0", "eval.every=0", "logger.mode=disabled"]
@@ -63,3 +63,24 @@ def test_tiny_selective_capture_run_with_a_uniform_sampler(tmp_path):
     st = load_state(str(run_dir / "checkpoints" / "round_0001"))
     assert int(st["cluster_ids"].min()) >= 0  # the capture stage I labelled every sample
     assert (run_dir / "models" / "round_0001" / "stage1.pt").is_file()
+
+    # the buffer-composition table of the run: re-labelled by its own last stage I, every sample
+    # gets the id the trainer stored (the slot -> data log mapping is right), and the rare share is
+    # the trainer's own figure
+    out = run_dir.parent / "composition.json"
+    res = run_tool(
+        "buffer_composition.py",
+        f"runs={run_dir}",
+        f"labeller={run_dir / 'models' / 'round_0001' / 'stage1.pt'}",
+        f"output={out}",
+    )
+    assert res.returncode == 0, res.stderr[-3000:]
+    (row,) = json.loads(out.read_text())
+    assert row["samples"] == summary["buffer_size"] and row["selective"] is True
+    assert row["labelled"] == row["samples"]
+    assert row["rare_share"] == pytest.approx(second["buffer_rare_share"])
+    assert row["cluster_entropy"] == pytest.approx(second["buffer_cluster_entropy"])
+    assert sum(row["families"].values()) == pytest.approx(1.0)
+    assert "| run | sampler | selective |" in res.stdout
+    bad = run_tool("buffer_composition.py", f"runs={tmp_path / 'nothing'}")
+    assert bad.returncode == 2 and "nothing" in bad.stderr
