@@ -6,7 +6,8 @@ for choices). A finished cell is one small JSON under ``results/<preset>/`` (con
 time per phase, per-round history, every scenario row of every final eval) and its final planner
 beside it; both are committed, so anyone can regenerate the report or evaluate the planner.
 
-Caching. A cell whose JSON exists is skipped. A cell interrupted in training resumes through the
+Caching. A cell whose JSON exists is skipped; one that lacks a final suite of the grid gets it
+from its committed planner (no retraining: `add_suites`). A cell interrupted in training resumes through the
 trainer's own exact resume (same run dir); one interrupted in its final evaluation reuses the
 suites already evaluated. So a grid can be completed over several sittings and machines.
 
@@ -250,8 +251,12 @@ def run_cell(grid: GridConfig, variant: str, seed: int, print_fn=print) -> dict:
 
     path = cell_path(grid, variant, seed)
     if path.is_file():
-        print_fn(f"[grid] {path} exists: cell skipped")
-        return json.loads(path.read_text())
+        record = json.loads(path.read_text())
+        missing = [s for s in grid.final_suites if s not in record.get("evals", {})]
+        if not missing:
+            print_fn(f"[grid] {path} exists: cell skipped")
+            return record
+        return add_suites(grid, record, path, missing, print_fn)
     t0 = time.perf_counter()
     record: dict[str, Any] = {
         "format": CELL_FORMAT,
@@ -323,6 +328,44 @@ def run_cell(grid: GridConfig, variant: str, seed: int, print_fn=print) -> dict:
     return record
 
 
+def add_suites(
+    grid: GridConfig, record: dict, path: Path, suites: list[str], print_fn=print
+) -> dict:
+    """A finished cell evaluated on more final suites: its committed planner (or the expert) on
+    each of ``suites``, under the perception it was trained with; nothing retrains. The cell JSON
+    is rewritten with the new evals beside the old ones."""
+    from caps_rl.eval.report import write_json_atomic
+
+    variant = record["cell"]["variant"]
+    for suite in suites:
+        print_fn(f"[grid] {path}: adding final suite {suite} (no training)")
+        if variant == EXPERT:
+            result = final_eval(EXPERT, suite, grid.final_limit, grid.eval_workers)
+        else:
+            planner = path.parent / record["planner"]
+            if not planner.is_file():
+                raise ConfigError(
+                    "final_suites", f"{suite} needs the cell's planner {planner}, which is missing"
+                )
+            cfg = record["config"]
+            result = final_eval(
+                "checkpoint",
+                suite,
+                grid.final_limit,
+                grid.eval_workers,
+                batch=grid.eval_batch,
+                checkpoint=planner,
+                driver_kwargs=perception_kwargs(
+                    cfg.get("perception", "privileged"), cfg.get("noise")
+                ),
+            )
+        record["evals"][suite] = result
+        record["wall_s"]["final_eval"][suite] = float(result.get("wall_s", 0.0))
+        record.setdefault("added_suites", {})[suite] = git_commit()
+        write_json_atomic(str(path), record)
+    return record
+
+
 def run_grid(grid: GridConfig, print_fn=print) -> list[dict]:
     """Every cell of the grid, in (variant, seed) order; finished cells are skipped."""
     out = []
@@ -336,6 +379,7 @@ def run_grid(grid: GridConfig, print_fn=print) -> list[dict]:
 __all__ = [
     "EXPERT",
     "GridConfig",
+    "add_suites",
     "cell_path",
     "compose_train_config",
     "final_eval",

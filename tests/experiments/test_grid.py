@@ -102,9 +102,18 @@ def test_smoke_grid_runs_caches_and_reports_byte_for_byte(tmp_path):
         "final_limit=3",
         "eval_workers=0",
     ]
+    # first on val only; a second run with bench220 added evaluates the cells' committed planners
+    # on it and retrains nothing, leaving the val evals as they were
+    first = _bench(
+        tmp_path, *[a for a in args if not a.startswith("final_suites")], "final_suites=[val]"
+    )
+    assert first.returncode == 0, first.stdout[-3000:] + first.stderr[-3000:]
+    results = tmp_path / "results" / "smoke"
+    val_only = json.loads((results / "caps_seed1.json").read_text())
+    assert set(val_only["evals"]) == {"val"}
     res = _bench(tmp_path, *args)
     assert res.returncode == 0, res.stdout[-3000:] + res.stderr[-3000:]
-    results = tmp_path / "results" / "smoke"
+    assert res.stdout.count("adding final suite bench220") == 5 and "rounds in" not in res.stdout
     cells = sorted(p.name for p in results.glob("*_seed*.json"))
     assert cells == [
         "caps_seed0.json",
@@ -123,6 +132,9 @@ def test_smoke_grid_runs_caches_and_reports_byte_for_byte(tmp_path):
     assert cell["config"]["sampler"]["name"] == "caps" and cell["config"]["seed"] == 1
     assert cell["commit"] and len(cell["history"]) == 2
     assert set(cell["evals"]) == {"val", "bench220"}
+    assert (
+        cell["evals"]["val"] == val_only["evals"]["val"] and cell["history"] == val_only["history"]
+    )
     assert len(cell["evals"]["bench220"]["scenarios"]) == 3
     assert (results / cell["planner"]).is_file()
     assert cell["wall_s"]["grid_overhead"] >= 0 and cell["wall_s"]["training"] > 0
