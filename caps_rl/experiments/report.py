@@ -44,6 +44,7 @@ LABELS = {
     "caps_no_agents_map": "CAPS, no agent / map context",
 }
 METRICS = ("sr", "ds", "rc", "collision", "timeout", "completion_time_s", "min_ttc_s")
+EXPERT_ROW = "expert"  # rule-based: no paired comparison with a learned baseline
 
 
 # ----------------------------------------------------------------------------- cells
@@ -106,10 +107,47 @@ def _ci(cells: Sequence[Mapping], suite: str, metric: str, keep=lambda row: True
     return None if any(np.isnan(x) for x in ci) else [round(x, 4) for x in ci]
 
 
+def _paired(
+    cells: Sequence[Mapping], base: Sequence[Mapping], suite: str, metric: str
+) -> list[float] | None:
+    """``metric`` of ``cells`` minus that of ``base`` (mean, lo, hi), paired: per training seed
+    both have, per scenario both ran (matched by family and scenario seed); the two-level bootstrap
+    then resamples seeds and scenarios of the differences. Pairing removes the scenario-difficulty
+    variance two independent intervals both carry, so a smaller gap is resolved. None without a
+    common seed."""
+
+    def by_scenario(cell: Mapping) -> dict:
+        return {
+            (r["family"], r["seed"]): row_value(r, metric)
+            for r in cell["evals"][suite]["scenarios"]
+        }
+
+    base_by_seed = {c["cell"]["seed"]: by_scenario(c) for c in base}
+    diffs = []
+    for c in cells:
+        b = base_by_seed.get(c["cell"]["seed"])
+        if b is None:
+            continue
+        a = by_scenario(c)
+        diffs.append(np.array([a[k] - b[k] for k in sorted(set(a) & set(b))]))
+    if not diffs:
+        return None
+    ci = hierarchical_bootstrap(diffs)
+    return None if any(np.isnan(x) for x in ci) else [round(x, 4) for x in ci]
+
+
+def baseline_of(perception: str = "privileged") -> str:
+    """The row a variant is compared with: uniform, under the same perception."""
+    return "uniform" if perception == "privileged" else f"uniform_{perception}"
+
+
 def summarize(cells: Iterable[Mapping], suite: str = "bench220") -> dict:
     """``{"samplers": {variant: {"seeds", "sr", "ds", "rc", "rare_sr", "families", ...}}}``: each
-    figure ``[mean, lo, hi]`` in percent (times in s), lo/hi the 95 % CI over seeds and scenarios."""
+    figure ``[mean, lo, hi]`` in percent (times in s), lo/hi the 95 % CI over seeds and scenarios;
+    ``sr_vs_uniform`` / ``ds_vs_uniform``: the paired difference to uniform (same perception)."""
     from caps_rl.sim.scenarios import FAMILIES, RARE_FAMILIES
+
+    cells = list(cells)
 
     out: dict[str, dict] = {}
     for variant, group in sorted(_by_variant(cells, suite).items()):
@@ -125,6 +163,12 @@ def summarize(cells: Iterable[Mapping], suite: str = "bench220") -> dict:
             if f in present
         }
         out[variant] = entry
+    groups = _by_variant(cells, suite)
+    for variant, group in groups.items():
+        base = baseline_of(group[0]["cell"].get("perception", "privileged"))
+        if variant != base and base in groups and variant != EXPERT_ROW:
+            for m in ("sr", "ds"):
+                out[variant][f"{m}_vs_{base}"] = _paired(group, groups[base], suite, m)
     return {
         "suite": suite,
         "ci": {"level": CI_LEVEL, "resamples": N_BOOT, "seed": BOOT_SEED},
@@ -158,7 +202,7 @@ def _metric_rows(s: Mapping, variants, keys, paper: Mapping, paper_fmt) -> list[
         [
             LABELS.get(v, v),
             _seeds(s.get(v)),
-            *(_fmt(s.get(v) and s[v][k]) for k in keys),
+            *(_fmt(s.get(v) and s[v].get(k)) for k in keys),
             paper_fmt(paper[v]) if v in paper else "–",
         ]
         for v in variants
@@ -169,9 +213,22 @@ def table1(summary: Mapping) -> str:
     from caps_rl.sim.scenarios import FAMILIES
 
     s = summary["samplers"]
-    head = ["sampler", "seeds", "DS", "SR %", "RC %", "rare SR %", "paper DS / SR"]
+    head = [
+        "sampler",
+        "seeds",
+        "DS",
+        "SR %",
+        "RC %",
+        "rare SR %",
+        "SR - uniform (paired)",
+        "paper DS / SR",
+    ]
     rows = _metric_rows(
-        s, TABLE1, ("ds", "sr", "rc", "rare_sr"), PAPER_TABLE1, lambda p: f"{p[0]:.2f} / {p[1]:.2f}"
+        s,
+        TABLE1,
+        ("ds", "sr", "rc", "rare_sr", "sr_vs_uniform"),
+        PAPER_TABLE1,
+        lambda p: f"{p[0]:.2f} / {p[1]:.2f}",
     )
     fam_head = ["sampler", *FAMILIES]
     fam_rows = [
@@ -229,11 +286,21 @@ def settings_table(val_summary: Mapping) -> str:
             _fmt(s[v]["ds"]),
             _fmt(s[v]["rare_sr"]),
             _fmt(s[v]["timeout"]),
+            _fmt(s[v].get("sr_vs_uniform")),
         ]
         for v in sorted(s)
-        if v.startswith("caps") or v == "uniform"
+        if v.startswith("caps") or v.startswith("uniform")
     ]
-    return _table(["variant (val)", "seeds", "SR %", "DS", "rare SR %", "timeouts %"], rows)
+    head = [
+        "variant (val)",
+        "seeds",
+        "SR %",
+        "DS",
+        "rare SR %",
+        "timeouts %",
+        "SR - uniform (paired)",
+    ]
+    return _table(head, rows)
 
 
 def drawn_table(cells: Iterable[Mapping]) -> str:
