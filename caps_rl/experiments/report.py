@@ -375,7 +375,8 @@ def plot_family_sr(summary: Mapping, path: Path) -> None:
     ax.set_xticks(x + 0.4 - width / 2, FAMILIES, rotation=30, ha="right")
     ax.set_ylabel("success rate % (95 % CI)")
     ax.set_ylim(0, 105)
-    ax.legend(fontsize=7, ncol=3)
+    if ax.get_legend_handles_labels()[0]:  # no cells of the suite: an empty plot, no legend
+        ax.legend(fontsize=7, ncol=3)
     ax.set_title(f"{summary['suite']}: success rate per family")
     fig.tight_layout()
     _savefig(fig, path)
@@ -404,7 +405,8 @@ def plot_learning_curve(cells: Iterable[Mapping], path: Path) -> None:
         ax.plot(xs, [float(np.mean(pts[x])) for x in xs], marker="o", label=LABELS.get(v, v))
     ax.set_xlabel("stage II draws (samples)")
     ax.set_ylabel("SR % on the periodic eval suite")
-    ax.legend(fontsize=7)
+    if ax.get_legend_handles_labels()[0]:
+        ax.legend(fontsize=7)
     fig.tight_layout()
     _savefig(fig, path)
     plt.close(fig)
