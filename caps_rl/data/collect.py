@@ -660,8 +660,11 @@ class EpisodeCollector:
                 from multiprocessing.managers import SyncManager
 
                 with children_ignore_sigint():  # the trainer decides how a Ctrl-C stops
-                    self._manager = SyncManager(ctx=multiprocessing.get_context("spawn"))
-                    self._manager.start(die_with_parent)
+                    manager = SyncManager(ctx=multiprocessing.get_context("spawn"))
+                    # kept only once started: a manager that failed to start has no shutdown(),
+                    # and close() must not hide the start's own error behind an AttributeError
+                    manager.start(die_with_parent)
+                self._manager = manager
                 self._jobs, self._weights = self._manager.Queue(), self._manager.dict()
         return self._jobs, self._weights
 

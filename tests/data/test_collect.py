@@ -307,3 +307,19 @@ def test_an_idle_env_of_a_worker_never_sleeps_while_another_drives(monkeypatch):
     assert not any(busy for _, busy in sleeps), "a sleep while an env was still driving"
     assert all(s > 0 for s, _ in sleeps) and len(sleeps) <= frames - driving + 1
     env.close()
+
+
+def test_a_job_queue_that_fails_to_start_reports_its_own_error(monkeypatch):
+    """The start's error reaches the caller (not an AttributeError of close() on a manager that
+    never started), and closing the collector afterwards is clean."""
+    from multiprocessing.managers import SyncManager
+
+    def refuse(self, *args, **kwargs):
+        raise RuntimeError("manager start refused (test)")
+
+    monkeypatch.setattr(SyncManager, "start", refuse)
+    specs = [ScenarioSpec("cruise", 0)]
+    with pytest.raises(RuntimeError, match="manager start refused"):
+        with EpisodeCollector(CollectConfig(workers=1, progress=False)) as collector:
+            list(collector.collect(specs, beta=1.0))
+    collector.close()  # again: nothing left to stop
