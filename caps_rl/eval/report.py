@@ -142,6 +142,17 @@ def evaluate(cfg, print_fn=print) -> dict:
         if cfg.policy == "checkpoint"
         else {}
     )
+    trained = None
+    if cfg.policy == "checkpoint":
+        from caps_rl.train.stage2 import trained_perception
+
+        trained = trained_perception(cfg.checkpoint)
+        if trained is not None and trained["perception"] != cfg.perception:
+            print_fn(
+                f"note: the planner was trained under perception={trained['perception']} and is "
+                f"evaluated under perception={cfg.perception} (pass perception="
+                f"{trained['perception']} to evaluate it as trained)"
+            )
     video_dir = _video_dir(cfg) if cfg.video else None
     t0 = time.perf_counter()
     rows = run_suite(
@@ -157,6 +168,7 @@ def evaluate(cfg, print_fn=print) -> dict:
     result = aggregate(rows, family_order=FAMILIES)
     result["scenarios"] = rows
     result["config"] = _config_dict(cfg)
+    result["trained_perception"] = trained
     result["wall_time_s"] = wall
     title = (
         f"policy={cfg.policy} suite={cfg.suite} scenarios={len(specs)} workers={cfg.workers} "

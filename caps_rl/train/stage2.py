@@ -215,6 +215,15 @@ def load_planner(path: str | os.PathLike, map_location: str | torch.device = "cp
     return _checked_model(ckpt, path, what, "planner", planner_config_from_dict, Planner)
 
 
+def trained_perception(path: str | os.PathLike) -> dict | None:
+    """``{"perception": mode, "noise": {...}}`` the planner of a trainer's ``planner.pt`` was
+    trained under, or None for a file that does not say (train_offline, runs before 2026-12-17)."""
+    from caps_rl.checkpoint import load_checkpoint
+
+    value = load_checkpoint(path, what="planner checkpoint").get("trained_perception")
+    return dict(value) if isinstance(value, dict) else None
+
+
 def _checked_model(ckpt: dict, path, what: str, key: str, config_from_dict, cls):
     """``cls`` built from ``ckpt[key + "_cfg"]`` with the weights ``ckpt[key]``, in eval mode; a
     config or weights that do not fit (this caps-rl's scene contract) are a CheckpointError."""

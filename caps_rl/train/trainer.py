@@ -728,8 +728,16 @@ class ContinualTrainer:
         folder = os.path.join(self.run_dir, "models", f"round_{r:04d}")
         if os.path.isfile(os.path.join(folder, "planner.pt")):
             return folder
+        from caps_rl.sim.perception import perception_kwargs
+
+        trained = {
+            "perception": "privileged",
+            **perception_kwargs(self.cfg.perception, self.cfg.noise),
+        }
         save_checkpoint(
-            os.path.join(folder, "planner.pt"), {**planner_entries(self.deployed), "round": r}
+            os.path.join(folder, "planner.pt"),
+            # what the learner saw in training: evaluate.py says so when it evaluates otherwise
+            {**planner_entries(self.deployed), "round": r, "trained_perception": trained},
         )
         if self.stage1_model is not None:
             save_checkpoint(

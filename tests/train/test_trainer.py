@@ -487,6 +487,33 @@ def test_a_noisy_run_collects_and_evaluates_under_its_noise(tmp_path, monkeypatc
     assert isinstance(driver.recorder, PerceptionRecorder)
     assert driver.recorder.perception.params.latency_frames == 2
     assert isinstance(driver.fork().recorder, PerceptionRecorder)
+    # the planner file says what it was trained under, and evaluating it otherwise says so
+    from caps_rl.eval.config import EvalConfig
+    from caps_rl.eval.report import evaluate
+    from caps_rl.sim.perception import NoiseParams
+    from caps_rl.train.stage2 import trained_perception
+
+    trained = trained_perception(seen["checkpoint"])
+    assert trained == {"perception": "noisy", "noise": tr.env_kwargs["noise"]}
+    lines = []
+
+    def eval_cfg(**kw):
+        from omegaconf import OmegaConf
+
+        return OmegaConf.structured(
+            EvalConfig(
+                policy="checkpoint", checkpoint=seen["checkpoint"], suite="quick", limit=1, **kw
+            )
+        )
+
+    out = evaluate(eval_cfg(), print_fn=lines.append)
+    assert out["trained_perception"] == trained
+    assert any("trained under perception=noisy" in line for line in lines)
+    lines.clear()
+    evaluate(
+        eval_cfg(perception="noisy", noise=NoiseParams(**trained["noise"])), print_fn=lines.append
+    )
+    assert not any("trained under" in line for line in lines)
 
 
 # ----------------------------------------------------------------------------- weight averaging
