@@ -20,7 +20,10 @@ docs: docs/results.md
 overrides: []
 # a variant = a name for continual_train overrides; a plain sampler name is sampler.name=<name>
 variants:
-  caps: [sampler.name=caps]   # the setting chosen on val goes here (docs/results.md says which)
+  # Table I's CAPS: the caps_*_ema setting with the highest mean val SR over seeds 0-2 (the rule fixed
+  # before seed 2 was in; docs/results.md, "CAPS settings on val"): alpha 0.5, inverse weighting. The
+  # weight average was rejected by the same sweep (uniform_ema below uniform, wider spread), so no EMA.
+  caps: [sampler.name=caps, sampler.alpha=0.5]
   caps_alpha0.25: [sampler.name=caps, sampler.alpha=0.25]
   caps_alpha0.5: [sampler.name=caps, sampler.alpha=0.5]
   caps_alpha1: [sampler.name=caps, sampler.alpha=1.0]
