@@ -26,20 +26,26 @@ WARMUP_STEPS = 3  # untimed steps first: lazy inits, allocator warm-up
 
 
 def _configs(spec: dict):
-    from dataclasses import replace
+    from dataclasses import fields, replace
 
-    from caps_rl.config import to_config
+    from caps_rl.config import ModelConfig, to_config
     from caps_rl.models.planner import PlannerConfig, Stage1Config
 
-    m = to_config({"model": spec["model"]}).model
+    model = dict(spec["model"])
+    known = {f.name for f in fields(ModelConfig)}
+    if "quantizer" not in known:  # the old side of a run: a tree from before FSQ, so the VQ
+        if model.pop("quantizer", "vq") != "vq":
+            raise ValueError("model.quantizer=fsq: the tree measured here has no FSQ quantiser")
+        model.pop("fsq", None)
+    m = to_config({"model": model}).model
     planner = PlannerConfig(encoder=replace(m.encoder, use_future=False), decoder=m.decoder)
+    quantizer = {"quantizer": m.quantizer, "fsq": m.fsq} if "quantizer" in known else {}
     stage1 = Stage1Config(
         encoder=replace(m.encoder, use_future=True),
         decoder=m.decoder,
         vq=m.vq,
         vq_weight=1.0,
-        quantizer=m.quantizer,
-        fsq=m.fsq,
+        **quantizer,
     )
     return planner, stage1
 

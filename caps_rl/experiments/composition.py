@@ -41,6 +41,7 @@ def run_composition(
     labelled = ids[ids >= 0]
     counts = torch.bincount(labelled, minlength=k) if labelled.numel() else torch.zeros(k)
     fam_counts = torch.bincount(family[family >= 0], minlength=len(FAMILIES))
+    critical = buf.column(("meta", "critical"), fill=0).bool()
     cfg = buf.config
     return {
         "run_dir": buf.run_dir,
@@ -56,7 +57,46 @@ def run_composition(
         "cluster_entropy": comp["cluster_entropy"],
         "cluster_perplexity": comp["cluster_perplexity"],
         "rare_share": comp["rare_share"],
+        "critical_share": float(critical.double().mean()) if buf.n else None,
+        **cluster_alignment(ids, family, critical, k),
         "families": {f: float(fam_counts[i]) / max(buf.n, 1) for i, f in enumerate(FAMILIES)},
+    }
+
+
+def cluster_alignment(
+    ids: torch.Tensor, family: torch.Tensor, critical: torch.Tensor, k: int
+) -> dict:
+    """Whether the clusters separate the rare situations, the precondition of CAPS: the largest
+    rare-family share of any cluster, the share of rare samples in rare-majority clusters, and the
+    rare-family and critical-frame share of stage II's draws under CAPS's inverse weighting at
+    alpha 0 (uniform), 0.5 and 1 (a cluster drawn with probability ~ n_c ** (1 - alpha)). If the
+    rare samples are spread thinly over large clusters, re-weighting clusters cannot raise them."""
+    from caps_rl.train.losses import rare_family_ids
+
+    ok = ids >= 0
+    if not bool(ok.any()):
+        return {"max_cluster_rare_share": None, "rare_in_rare_majority": None, "draws": {}}
+    ids, rare, crit = ids[ok], torch.isin(family[ok], rare_family_ids()), critical[ok]
+    n = torch.bincount(ids, minlength=k).double()
+    live = n > 0
+    rare_share = torch.bincount(ids[rare], minlength=k).double()[live] / n[live]
+    crit_share = torch.bincount(ids[crit], minlength=k).double()[live] / n[live]
+    majority = rare_share > 0.5
+    rare_n = rare_share * n[live]
+    draws = {}
+    for alpha in (0.0, 0.5, 1.0):
+        p = n[live] ** (1.0 - alpha)
+        p = p / p.sum()
+        draws[f"alpha_{alpha}"] = {
+            "rare_share": float((p * rare_share).sum()),
+            "critical_share": float((p * crit_share).sum()),
+        }
+    return {
+        "max_cluster_rare_share": float(rare_share.max()),
+        "rare_in_rare_majority": float(rare_n[majority].sum() / rare_n.sum())
+        if rare_n.sum()
+        else None,
+        "draws": draws,
     }
 
 
@@ -64,18 +104,24 @@ def composition_table(rows: list[dict]) -> str:
     """A markdown table of `run_composition` rows."""
     head = (
         "| run | sampler | selective | samples / capacity | rare share | cluster entropy [nats] "
-        "| perplexity | clusters used |"
+        "| perplexity | clusters used | max rare share of a cluster | rare draws at alpha 0 / 0.5 / 1 |"
     )
-    lines = [head, "| --- | --- | --- | ---: | ---: | ---: | ---: | ---: |"]
+    lines = [head, "| --- | --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: |"]
     for r in rows:
         ent = r["cluster_entropy"]
+        draws = " / ".join(_pct(d["rare_share"]) for d in r["draws"].values()) or "-"
         lines.append(
             f"| {os.path.basename(r['run_dir'])} | {r['sampler']} | {r['selective']} "
             f"| {r['samples']} / {r['capacity']} | {100 * (r['rare_share'] or 0):.1f} % "
             f"| {'-' if ent is None else f'{ent:.2f}'} "
-            f"| {'-' if ent is None else f'{math.exp(ent):.1f}'} | {r['clusters_used']} |"
+            f"| {'-' if ent is None else f'{math.exp(ent):.1f}'} | {r['clusters_used']} "
+            f"| {_pct(r['max_cluster_rare_share'])} | {draws} |"
         )
     return "\n".join(lines)
 
 
-__all__ = ["composition_table", "run_composition"]
+def _pct(x: float | None) -> str:
+    return "-" if x is None else f"{100 * x:.1f} %"
+
+
+__all__ = ["cluster_alignment", "composition_table", "run_composition"]

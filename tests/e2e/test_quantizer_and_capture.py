@@ -81,6 +81,10 @@ def test_tiny_selective_capture_run_with_a_uniform_sampler(tmp_path):
     assert row["rare_share"] == pytest.approx(second["buffer_rare_share"])
     assert row["cluster_entropy"] == pytest.approx(second["buffer_cluster_entropy"])
     assert sum(row["families"].values()) == pytest.approx(1.0)
+    # alpha 0 draws clusters in proportion to their size: the buffer's own shares
+    assert row["draws"]["alpha_0.0"]["rare_share"] == pytest.approx(row["rare_share"])
+    assert row["draws"]["alpha_0.0"]["critical_share"] == pytest.approx(row["critical_share"])
+    assert 0.0 <= row["max_cluster_rare_share"] <= 1.0
     assert "| run | sampler | selective |" in res.stdout
     bad = run_tool("buffer_composition.py", f"runs={tmp_path / 'nothing'}")
     assert bad.returncode == 2 and "nothing" in bad.stderr
