@@ -243,6 +243,30 @@ def final_eval(
     return result
 
 
+def cell_eval(
+    grid: GridConfig,
+    suite: str,
+    planner: Path | None = None,
+    perception: str = "privileged",
+    noise: Any = None,
+    cache: Path | None = None,
+) -> dict:
+    """One final suite of a cell: the expert (``planner`` None) or the cell's planner under the
+    perception it was trained with, at the grid's limit, workers and lock-step batch."""
+    if planner is None:
+        return final_eval(EXPERT, suite, grid.final_limit, grid.eval_workers, cache=cache)
+    return final_eval(
+        "checkpoint",
+        suite,
+        grid.final_limit,
+        grid.eval_workers,
+        batch=grid.eval_batch,
+        checkpoint=planner,
+        cache=cache,
+        driver_kwargs=perception_kwargs(perception, noise),
+    )
+
+
 def run_cell(grid: GridConfig, variant: str, seed: int, print_fn=print) -> dict:
     """Train (or resume) and evaluate one cell; write its JSON and planner; return the record."""
     import json
@@ -272,10 +296,7 @@ def run_cell(grid: GridConfig, variant: str, seed: int, print_fn=print) -> dict:
         run_dir = Path(grid.runs_dir) / grid.preset / cell_name(variant, seed, grid.perception)
         run_dir.mkdir(parents=True, exist_ok=True)
         evals = {
-            s: final_eval(
-                EXPERT, s, grid.final_limit, grid.eval_workers, cache=run_dir / f"final_{s}.json"
-            )
-            for s in grid.final_suites
+            s: cell_eval(grid, s, cache=run_dir / f"final_{s}.json") for s in grid.final_suites
         }
         train_s, history, config, planner_file = 0.0, [], None, None
     else:
@@ -289,15 +310,13 @@ def run_cell(grid: GridConfig, variant: str, seed: int, print_fn=print) -> dict:
         last = summary["rounds"] - 1
         planner = Path(cfg.run_dir) / "models" / f"round_{last:04d}" / "planner.pt"
         evals = {
-            s: final_eval(
-                "checkpoint",
+            s: cell_eval(
+                grid,
                 s,
-                grid.final_limit,
-                grid.eval_workers,
-                batch=grid.eval_batch,
-                checkpoint=planner,
+                planner,
+                cfg.perception,
+                cfg.noise,
                 cache=Path(cfg.run_dir) / "eval" / f"grid_final_{s}.json",
-                driver_kwargs=perception_kwargs(cfg.perception, cfg.noise),
             )
             for s in grid.final_suites
         }
@@ -340,7 +359,7 @@ def add_suites(
     for suite in suites:
         print_fn(f"[grid] {path}: adding final suite {suite} (no training)")
         if variant == EXPERT:
-            result = final_eval(EXPERT, suite, grid.final_limit, grid.eval_workers)
+            result = cell_eval(grid, suite)
         else:
             planner = path.parent / record["planner"]
             if not planner.is_file():
@@ -348,16 +367,8 @@ def add_suites(
                     "final_suites", f"{suite} needs the cell's planner {planner}, which is missing"
                 )
             cfg = record["config"]
-            result = final_eval(
-                "checkpoint",
-                suite,
-                grid.final_limit,
-                grid.eval_workers,
-                batch=grid.eval_batch,
-                checkpoint=planner,
-                driver_kwargs=perception_kwargs(
-                    cfg.get("perception", "privileged"), cfg.get("noise")
-                ),
+            result = cell_eval(
+                grid, suite, planner, cfg.get("perception", "privileged"), cfg.get("noise")
             )
         record["evals"][suite] = result
         record["wall_s"]["final_eval"][suite] = float(result.get("wall_s", 0.0))
@@ -380,6 +391,7 @@ __all__ = [
     "EXPERT",
     "GridConfig",
     "add_suites",
+    "cell_eval",
     "cell_path",
     "compose_train_config",
     "final_eval",

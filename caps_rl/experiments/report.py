@@ -147,10 +147,9 @@ def summarize(cells: Iterable[Mapping], suite: str = "bench220") -> dict:
     ``sr_vs_uniform`` / ``ds_vs_uniform``: the paired difference to uniform (same perception)."""
     from caps_rl.sim.scenarios import FAMILIES, RARE_FAMILIES
 
-    cells = list(cells)
-
     out: dict[str, dict] = {}
-    for variant, group in sorted(_by_variant(cells, suite).items()):
+    groups = _by_variant(cells, suite)
+    for variant, group in sorted(groups.items()):
         entry: dict = {"seeds": [c["cell"]["seed"] for c in group]}
         entry["scenarios"] = len(group[0]["evals"][suite]["scenarios"])
         for m in METRICS:
@@ -163,7 +162,6 @@ def summarize(cells: Iterable[Mapping], suite: str = "bench220") -> dict:
             if f in present
         }
         out[variant] = entry
-    groups = _by_variant(cells, suite)
     for variant, group in groups.items():
         base = baseline_of(group[0]["cell"].get("perception", "privileged"))
         if variant != base and base in groups and variant != EXPERT_ROW:
