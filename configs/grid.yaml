@@ -24,6 +24,9 @@ variants:
   # before seed 2 was in; docs/results.md, "CAPS settings on val"): alpha 0.5, inverse weighting. The
   # weight average was rejected by the same sweep (uniform_ema below uniform, wider spread), so no EMA.
   caps: [sampler.name=caps, sampler.alpha=0.5]
+  # Table II: the same CAPS setting with context removed from the stage I encoder (caps_rl/clustering/registry.py)
+  caps_no_agents: [sampler.name=caps_no_agents, sampler.alpha=0.5]
+  caps_no_agents_map: [sampler.name=caps_no_agents_map, sampler.alpha=0.5]
   caps_alpha0.25: [sampler.name=caps, sampler.alpha=0.25]
   caps_alpha0.5: [sampler.name=caps, sampler.alpha=0.5]
   caps_alpha1: [sampler.name=caps, sampler.alpha=1.0]
@@ -33,3 +36,11 @@ variants:
   caps_alpha1_ema: [sampler.name=caps, sampler.alpha=1.0, stage2.ema_decay=0.995]
   caps_alpha0.5_ema: [sampler.name=caps, sampler.alpha=0.5, stage2.ema_decay=0.995]
   caps_effective_number_ema: [sampler.name=caps, sampler.weighting=effective_number, stage2.ema_decay=0.995]
+  # issue 12, FSQ against the VQ: Table I's CAPS with the finite scalar quantiser (levels [4,4,4] = 64 codes)
+  caps_fsq: [sampler.name=caps, sampler.alpha=0.5, model.quantizer=fsq]
+  # issue 12, selective capture at equal buffer size: a 3,000-sample buffer (a bench cell collects about
+  # 7,200), filled by plain or selective collection, trained on with uniform or Table I's CAPS draws
+  uniform_cap3k: [sampler.name=uniform, buffer.capacity=3000]
+  caps_cap3k: [sampler.name=caps, sampler.alpha=0.5, buffer.capacity=3000]
+  uniform_cap3k_selective: [sampler.name=uniform, buffer.capacity=3000, collect.selective.enabled=true]
+  caps_cap3k_selective: [sampler.name=caps, sampler.alpha=0.5, buffer.capacity=3000, collect.selective.enabled=true]
