@@ -17,6 +17,18 @@ from caps_rl.experiments.stats import BOOT_SEED, CI_LEVEL, N_BOOT, hierarchical_
 SUMMARY_FILE = "summary.json"
 TABLE1 = ("expert", "uniform", "endpoint", "anchor", "per", "caps")
 TABLE2 = ("caps", "caps_no_agents", "caps_no_agents_map")
+PERCEPTION_ROWS = ("uniform", "caps")  # issue 13: trained and evaluated under `perception=noisy`
+QUANTIZER_ROWS = {"caps": "vq", "caps_fsq": "fsq"}  # issue 12: the same CAPS, VQ or FSQ stage I
+# issue 12: (sampler, capture) at one buffer size; each selective row is paired with its plain row
+CAPTURE_ROWS = {
+    "uniform_cap3k": ("uniform", "plain", None),
+    "caps_cap3k": ("caps", "plain", None),
+    "uniform_cap3k_selective": ("uniform", "selective", "uniform_cap3k"),
+    "caps_cap3k_selective": ("caps", "selective", "caps_cap3k"),
+}
+COMPOSITION_DIR = (
+    "composition"  # results/<preset>/composition/*.json: scripts/buffer_composition.py
+)
 # the paper's own figures (privileged input, Bench2Drive's 220 short scenarios in CARLA): theirs,
 # printed beside ours for reference, never mixed into our statistics
 PAPER_TABLE1 = {  # (DS, SR %): the paper's Tables I and III
@@ -287,7 +299,9 @@ def settings_table(val_summary: Mapping) -> str:
             _fmt(s[v].get("sr_vs_uniform")),
         ]
         for v in sorted(s)
-        if v.startswith("caps") or v.startswith("uniform")
+        if (v.startswith("caps") or v.startswith("uniform"))
+        and v not in QUANTIZER_ROWS.keys() - {"caps"}
+        and v not in CAPTURE_ROWS
     ]
     head = [
         "variant (val)",
@@ -297,6 +311,135 @@ def settings_table(val_summary: Mapping) -> str:
         "rare SR %",
         "timeouts %",
         "SR - uniform (paired)",
+    ]
+    return _table(head, rows)
+
+
+def perception_table(summary: Mapping) -> str:
+    """The paper's bracketed rows: each learned sampler under privileged and noisy perception."""
+    s = summary["samplers"]
+    rows = []
+    for v in PERCEPTION_ROWS:
+        noisy = f"{v}_noisy"
+        rows.append(
+            [
+                LABELS.get(v, v),
+                f"{_seeds(s.get(v))} / {_seeds(s.get(noisy))}",
+                *(
+                    _fmt(s.get(name) and s[name].get(k))
+                    for k in ("ds", "sr")
+                    for name in (v, noisy)
+                ),
+                _fmt(s.get(noisy) and s[noisy].get("rare_sr")),
+                _fmt(s.get(noisy) and s[noisy].get("sr_vs_uniform_noisy")),
+            ]
+        )
+    head = [
+        "sampler",
+        "seeds (privileged / noisy)",
+        "DS privileged",
+        "DS noisy",
+        "SR % privileged",
+        "SR % noisy",
+        "rare SR % noisy",
+        "SR - uniform, noisy (paired)",
+    ]
+    return _table(head, rows)
+
+
+def _last(cells: Sequence[Mapping], key: str) -> str:
+    """Mean over seeds of a last-round history figure (a dash where no cell has it)."""
+    vals = [c["history"][-1].get(key) for c in cells if c.get("history")]
+    vals = [x for x in vals if x is not None]
+    return "–" if not vals else f"{float(np.mean(vals)):.3g}"
+
+
+def quantizer_table(val_summary: Mapping, cells: Iterable[Mapping]) -> str:
+    """VQ against FSQ on val: the same CAPS setting, codes used and perplexity of the last round."""
+    s, groups = val_summary["samplers"], _by_variant(cells, "val")
+    rows = [
+        [
+            v,
+            q,
+            _seeds(s.get(v)),
+            *(_fmt(s.get(v) and s[v].get(k)) for k in ("sr", "ds", "rare_sr", "sr_vs_uniform")),
+            _last(groups.get(v, []), "clusters_used"),
+            _last(groups.get(v, []), "stage1_perplexity"),
+            _last(groups.get(v, []), "buffer_cluster_entropy"),
+        ]
+        for v, q in QUANTIZER_ROWS.items()
+    ]
+    head = [
+        "variant (val)",
+        "quantizer",
+        "seeds",
+        "SR %",
+        "DS",
+        "rare SR %",
+        "SR - uniform (paired)",
+        "codes used",
+        "perplexity (stage I)",
+        "buffer cluster entropy [nats]",
+    ]
+    return _table(head, rows)
+
+
+def load_composition(results_dir: str | Path, preset: str) -> dict[str, dict]:
+    """`scripts/buffer_composition.py` rows under results/<preset>/composition/, by run name."""
+    folder = Path(results_dir) / preset / COMPOSITION_DIR
+    rows: dict[str, dict] = {}
+    for path in sorted(folder.glob("*.json")) if folder.is_dir() else []:
+        for r in json.loads(path.read_text()):
+            rows[Path(r["run_dir"]).name] = r
+    return rows
+
+
+def capture_table(val_summary: Mapping, cells: Iterable[Mapping], composition: Mapping) -> str:
+    """Plain against selective capture at one buffer size, uniform or CAPS draws, on val: the
+    buffer's rare-family share and cluster entropy (one common labeller, mean over seeds) and SR."""
+    s, groups = val_summary["samplers"], _by_variant(cells, "val")
+    rows = []
+    for v, (sampler, capture, plain) in CAPTURE_ROWS.items():
+        comp = [
+            composition[f"{v}_seed{c['cell']['seed']}"]
+            for c in groups.get(v, [])
+            if f"{v}_seed{c['cell']['seed']}" in composition
+        ]
+
+        def mean(key: str, comp=comp, fmt: str = ".3g") -> str:
+            vals = [r[key] for r in comp if r.get(key) is not None]
+            return "–" if not vals else format(float(np.mean(vals)), fmt)
+
+        paired = (
+            _paired(groups[v], groups[plain], "val", "sr")
+            if plain and v in groups and plain in groups
+            else None
+        )
+        rows.append(
+            [
+                sampler,
+                capture,
+                _seeds(s.get(v)),
+                f"{mean('samples', fmt='.0f')} / {mean('capacity', fmt='.0f')}",
+                mean("rare_share"),
+                mean("critical_share"),
+                mean("cluster_entropy"),
+                *(_fmt(s.get(v) and s[v].get(k)) for k in ("sr", "ds", "rare_sr")),
+                _fmt(paired),
+            ]
+        )
+    head = [
+        "stage II draws",
+        "capture",
+        "seeds",
+        "buffer samples / capacity",
+        "rare-family share of the buffer",
+        "critical share of the buffer",
+        "buffer cluster entropy [nats], common labeller",
+        "SR % (val)",
+        "DS (val)",
+        "rare SR % (val)",
+        "SR - plain capture (paired)",
     ]
     return _table(head, rows)
 
@@ -473,6 +616,30 @@ def write_report(results_dir: str | Path, preset: str, docs: str | Path) -> dict
         "",
         settings_table(val),
         "",
+        "## Perception: privileged against noisy detections (bench220)",
+        "",
+        "Each row trained and evaluated under the same perception (`perception=noisy`: "
+        "`caps_rl/sim/perception.py`; the expert and its labels stay privileged). The paired "
+        "difference is to uniform under the same noise.",
+        "",
+        perception_table(bench),
+        "",
+        "## Stage I's quantiser: VQ against FSQ (val)",
+        "",
+        quantizer_table(val, cells),
+        "",
+        "## Selective capture at equal buffer size (val)",
+        "",
+        "A 3,000-sample buffer (a cell collects about 6,000 samples), filled by plain or selective "
+        "collection (`collect.selective`). Buffer figures are those of the last round, every "
+        "buffer re-labelled by one common stage I (`results/"
+        + preset
+        + "/"
+        + COMPOSITION_DIR
+        + "/`, written by `scripts/buffer_composition.py`).",
+        "",
+        capture_table(val, cells, load_composition(results_dir, preset)),
+        "",
         "## What stage II drew",
         "",
         drawn_table(cells),
@@ -496,4 +663,4 @@ def write_report(results_dir: str | Path, preset: str, docs: str | Path) -> dict
     return bench
 
 
-__all__ = ["load_cells", "row_value", "summarize", "write_report"]
+__all__ = ["load_cells", "load_composition", "row_value", "summarize", "write_report"]

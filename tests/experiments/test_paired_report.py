@@ -57,3 +57,75 @@ def test_paired_difference_needs_a_common_seed_and_matches_perception():
     assert s["caps"]["sr_vs_uniform"] is None
     assert s["caps_noisy"]["sr_vs_uniform_noisy"][0] == pytest.approx(50.0)
     assert "sr_vs_uniform" not in s["caps_noisy"]
+
+
+def _with_eval(cell: dict, suite: str, history: dict | None = None) -> dict:
+    cell["evals"] = {suite: cell["evals"]["val"]}
+    if history is not None:
+        cell["history"] = [history]
+    return cell
+
+
+def test_perception_table_puts_the_noisy_row_beside_the_privileged_one():
+    from caps_rl.experiments.report import perception_table
+
+    cells = [
+        _with_eval(_cell("uniform", 0, [1, 1, 1, 1]), "bench220"),
+        _with_eval(_cell("uniform", 0, [1, 0, 1, 0], perception="noisy"), "bench220"),
+        _with_eval(_cell("caps", 0, [1, 1, 0, 0], perception="noisy"), "bench220"),
+    ]
+    table = perception_table(summarize(cells, "bench220"))
+    uniform, caps = table.splitlines()[2:]
+    cols = [c.strip() for c in uniform.split("|")[1:-1]]
+    assert cols[1] == "1 / 1"
+    assert cols[4].startswith("100.0") and cols[5].startswith("50.0")  # SR privileged, noisy
+    cols = [c.strip() for c in caps.split("|")[1:-1]]
+    assert cols[1] == "– / 1" and cols[4] == "–" and cols[5].startswith("50.0")
+    assert cols[7].startswith("0.0")  # paired with uniform under the same noise: 50 - 50
+
+
+def test_capture_table_pairs_selective_with_plain_and_reads_the_common_labeller(tmp_path):
+    import json
+
+    from caps_rl.experiments.report import capture_table, load_composition, quantizer_table
+
+    hist = {"clusters_used": 10, "stage1_perplexity": 7.5, "buffer_cluster_entropy": 2.0}
+    cells = [
+        _cell("uniform_cap3k", 0, [1, 0, 0, 0]),
+        _cell("uniform_cap3k_selective", 0, [1, 1, 1, 0]),
+        _with_eval(_cell("caps_fsq", 0, [1, 1, 0, 0]), "val", hist),
+    ]
+    folder = tmp_path / "bench" / "composition"
+    folder.mkdir(parents=True)
+    rows = [
+        {
+            "run_dir": "/x/uniform_cap3k_seed0",
+            "samples": 3000,
+            "capacity": 3000,
+            "rare_share": 0.1,
+            "critical_share": 0.2,
+            "cluster_entropy": 3.0,
+        },
+        {
+            "run_dir": "/x/uniform_cap3k_selective_seed0",
+            "samples": 3000,
+            "capacity": 3000,
+            "rare_share": 0.3,
+            "critical_share": 0.25,
+            "cluster_entropy": 3.5,
+        },
+    ]
+    (folder / "cap3k.json").write_text(json.dumps(rows))
+    comp = load_composition(tmp_path, "bench")
+    assert set(comp) == {"uniform_cap3k_seed0", "uniform_cap3k_selective_seed0"}
+    val = summarize(cells, "val")
+    lines = capture_table(val, cells, comp).splitlines()[2:]
+    plain = [c.strip() for c in lines[0].split("|")[1:-1]]
+    selective = [c.strip() for c in lines[2].split("|")[1:-1]]
+    assert plain[3:7] == ["3000 / 3000", "0.1", "0.2", "3"]
+    assert plain[-1] == "–"  # a plain row has nothing to pair with
+    assert selective[4] == "0.3" and selective[6] == "3.5"
+    assert selective[-1].startswith("50.0")  # 3 of 4 against 1 of 4, same scenarios
+    assert [c.strip() for c in lines[1].split("|")[1:-1]][2] == "–"  # caps_cap3k: no cell
+    fsq = [c.strip() for c in quantizer_table(val, cells).splitlines()[3].split("|")[1:-1]]
+    assert fsq[:3] == ["caps_fsq", "fsq", "1"] and fsq[-3:] == ["10", "7.5", "2"]
