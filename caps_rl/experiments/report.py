@@ -524,14 +524,50 @@ def plot_family_sr(summary: Mapping, path: Path) -> None:
     plt.close(fig)
 
 
-def plot_learning_curve(cells: Iterable[Mapping], path: Path) -> None:
-    """Periodic eval SR (the preset evaluates on val) against stage II draws, mean over seeds."""
+SIZING_DIR = "sizing"  # results/sizing/val_curve_*.json: the learning curves that sized a preset
+
+
+def load_sizing_curves(results_dir: str | Path) -> dict[str, dict[int, list[float]]]:
+    """``{variant: {stage II draws: [val SR per seed]}}`` from results/sizing/val_curve_*.json
+    (runs named ``<variant>_s<seed>``, rounds evaluated on all of val after training)."""
+    import re
+
+    curves: dict[str, dict[int, list[float]]] = {}
+    folder = Path(results_dir) / SIZING_DIR
+    for path in sorted(folder.glob("val_curve_*.json")) if folder.is_dir() else []:
+        doc = json.loads(path.read_text())
+        for run, rounds in sorted(doc["runs"].items()):
+            variant = re.sub(r"_s\d+$", "", run)
+            for r, ev in rounds.items():
+                draws = (int(r) + 1) * int(doc["draws_per_round"])
+                curves.setdefault(variant, {}).setdefault(draws, []).append(ev["overall"]["sr"])
+    return curves
+
+
+def _curve_table(curves: Mapping) -> str:
+    """The sizing curves as a table: SR % (mean over seeds) per variant at each number of draws."""
+    draws = sorted({d for pts in curves.values() for d in pts})
+    rows = [
+        [v, str(max(len(x) for x in pts.values()))]
+        + [f"{np.mean(pts[d]):.1f}" if d in pts else "–" for d in draws]
+        for v, pts in sorted(curves.items())
+    ]
+    return _table(["variant", "seeds", *(f"{d:,} draws" for d in draws)], rows) if rows else ""
+
+
+def plot_learning_curve(
+    cells: Iterable[Mapping], path: Path, sizing: Mapping | None = None
+) -> None:
+    """Val SR against stage II draws, mean over seeds: the periodic evals of the cells and the
+    sizing runs' curves (``load_sizing_curves``)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    curves: dict[str, dict[int, list[float]]] = {}
+    curves: dict[str, dict[int, list[float]]] = {
+        v: {d: list(srs) for d, srs in pts.items()} for v, pts in (sizing or {}).items()
+    }
     for c in cells:
         if not c.get("history") or not c.get("config"):
             continue
@@ -545,7 +581,7 @@ def plot_learning_curve(cells: Iterable[Mapping], path: Path) -> None:
         xs = sorted(pts)
         ax.plot(xs, [float(np.mean(pts[x])) for x in xs], marker="o", label=LABELS.get(v, v))
     ax.set_xlabel("stage II draws (samples)")
-    ax.set_ylabel("SR % on the periodic eval suite")
+    ax.set_ylabel("SR % on val")
     if ax.get_legend_handles_labels()[0]:
         ax.legend(fontsize=7)
     fig.tight_layout()
@@ -570,7 +606,8 @@ def write_report(results_dir: str | Path, preset: str, docs: str | Path) -> dict
     fam_png = docs.with_name(f"{preset}_family_sr.png")
     curve_png = docs.with_name(f"{preset}_val_curve.png")
     plot_family_sr(bench, fam_png)
-    plot_learning_curve(cells, curve_png)
+    sizing = load_sizing_curves(results_dir)
+    plot_learning_curve(cells, curve_png, sizing)
     commits = sorted({c.get("commit") or "unknown" for c in cells})
     budget = next((c["config"] for c in cells if c.get("config")), None)
     lines = [
@@ -645,6 +682,12 @@ def write_report(results_dir: str | Path, preset: str, docs: str | Path) -> dict
         drawn_table(cells),
         "",
         "## Learning curve on val",
+        "",
+        "Val SR (all 110 scenarios) against stage II draws: the runs that sized this preset "
+        f"(`{Path(results_dir) / SIZING_DIR}/`, their command inside) and any periodic "
+        "evaluations of the cells.",
+        "",
+        _curve_table(sizing),
         "",
         f"![SR on val against stage II draws]({curve_png.name})",
         "",

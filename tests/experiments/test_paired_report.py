@@ -1,4 +1,4 @@
-"""The report's paired comparison with uniform (caps_rl.experiments.report.summarize)."""
+"""The report's tables: paired comparisons with uniform, perception, quantiser, capture, sizing curves."""
 
 from __future__ import annotations
 
@@ -129,3 +129,20 @@ def test_capture_table_pairs_selective_with_plain_and_reads_the_common_labeller(
     assert [c.strip() for c in lines[1].split("|")[1:-1]][2] == "–"  # caps_cap3k: no cell
     fsq = [c.strip() for c in quantizer_table(val, cells).splitlines()[3].split("|")[1:-1]]
     assert fsq[:3] == ["caps_fsq", "fsq", "1"] and fsq[-3:] == ["10", "7.5", "2"]
+
+
+def test_sizing_curves_become_draws_against_mean_sr(tmp_path):
+    import json
+
+    from caps_rl.experiments.report import load_sizing_curves
+
+    ev = lambda sr: {"overall": {"sr": sr}}  # noqa: E731
+    doc = {
+        "draws_per_round": 100,
+        "runs": {"caps_s0": {"0": ev(50.0), "2": ev(70.0)}, "caps_s1": {"0": ev(60.0)}},
+    }
+    (tmp_path / "sizing").mkdir()
+    (tmp_path / "sizing" / "val_curve_seed0.json").write_text(json.dumps(doc))
+    curves = load_sizing_curves(tmp_path)
+    assert curves == {"caps": {100: [50.0, 60.0], 300: [70.0]}}
+    assert load_sizing_curves(tmp_path / "missing") == {}
