@@ -442,6 +442,12 @@ class ContinualTrainer:
         if self.cfg.perception != "privileged" or old["perception"] != "privileged":
             old["noise"] = saved["config"].get("noise")
             new["noise"] = as_dict(self.cfg)["noise"]
+        # selective capture shapes what the buffer holds (and, for uniform/per, adds a capture-only
+        # stage I to the state); a run saved before it existed captured everything
+        old_sel = (saved["config"].get("collect") or {}).get("selective") or {"enabled": False}
+        new_sel = as_dict(self.cfg)["collect"]["selective"]
+        if old_sel.get("enabled") or new_sel["enabled"]:
+            old["collect"], new["collect"] = {"selective": old_sel}, {"selective": new_sel}
         bad = _diff_frozen(old, new)
         if bad is not None:
             raise ConfigError(

@@ -456,6 +456,19 @@ def test_selective_capture_is_the_same_in_a_resumed_run(tmp_path):
     assert kept_a == kept_b and kept_a[0] == 40 and kept_a[2] < 40
     assert buffer_view(a)["pairs"] == buffer_view(b2)["pairs"]  # the same samples, same slots
     assert buffer_view(a)["cluster_id"] == buffer_view(b2)["cluster_id"]
+    # the capture rule is frozen: switching it off, or changing its target, is refused by name
+    with pytest.raises(ConfigError, match="^collect.selective.enabled"):
+        ContinualTrainer(tiny_cfg(tmp_path / "b"))
+    retarget = {
+        "collect": {"selective": {**SELECTIVE["collect"]["selective"], "target_share": 0.2}}
+    }
+    with pytest.raises(ConfigError, match="^collect.selective.target_share"):
+        ContinualTrainer(tiny_cfg(tmp_path / "b", **retarget))
+    plain = ContinualTrainer(tiny_cfg(tmp_path / "plain"))
+    plain._open_run_dir()
+    fake_round(plain, 0)
+    with pytest.raises(ConfigError, match="^collect.selective.enabled"):  # nor switched on
+        ContinualTrainer(tiny_cfg(tmp_path / "plain", **SELECTIVE))
 
 
 def test_a_noisy_run_collects_and_evaluates_under_its_noise(tmp_path, monkeypatch):
