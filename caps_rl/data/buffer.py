@@ -84,8 +84,9 @@ def finite_mask(samples: TensorDictBase) -> torch.Tensor:
     n = samples.batch_size[0]
     ok = torch.ones(n, dtype=torch.bool, device=samples.device)
     for value in samples.values(include_nested=True, leaves_only=True):
-        if value.is_floating_point():
-            ok &= torch.isfinite(value.reshape(n, -1)).all(-1)
+        if value.is_floating_point():  # flatten(1), not reshape(n, -1): n may be 0
+            flat = value.flatten(1) if value.dim() > 1 else value.unsqueeze(1)
+            ok &= torch.isfinite(flat).all(-1)
     return ok
 
 

@@ -345,7 +345,11 @@ def cluster_stats(ids: torch.Tensor, num_clusters: int, sampler: Any = None) -> 
     k = num_clusters
     ids = ids.long()
     labelled = ids[ids >= 0]
-    counts = torch.bincount(labelled, minlength=k)[:k].numpy()
+    if labelled.numel() and int(labelled.max()) >= k:  # a labeller with more codes than clusters
+        raise ValueError(
+            f"cluster id {int(labelled.max())} is outside sampler.num_clusters={k} (ids 0..{k - 1})"
+        )
+    counts = torch.bincount(labelled, minlength=k).numpy()
     stats = sampler.stats() if hasattr(sampler, "stats") else None
     if stats is not None:
         probs = np.asarray(stats["cluster_probability"], dtype=np.float64)

@@ -35,6 +35,8 @@ def test_non_finite_samples_are_refused_and_counted(tmp_path):
     all_bad = scenes(2)
     all_bad["route"][:] = float("nan")
     assert B.add_samples(rb, all_bad).refused == 2 and len(rb) == 5
+    empty = B.add_samples(rb, scenes(0))  # an episode that left no sample
+    assert (empty.added, empty.refused, len(rb)) == (0, 0, 5)
 
 
 def test_round_trip_same_sampler_keeps_data_counters_and_sampler_state(tmp_path):

@@ -221,6 +221,15 @@ def test_script_exits_nonzero_naming_the_key(tmp_path, monkeypatch, capsys, args
 # ----------------------------------------------------------------------------- schedules, specs
 
 
+def test_cluster_stats_refuse_an_id_outside_the_clusters():
+    from caps_rl.train.trainer import cluster_stats
+
+    stats = cluster_stats(torch.tensor([0, 2, 2, -1]), 3)
+    assert stats["counts"].tolist() == [1, 0, 2] and stats["weights"].tolist() == [1.0, 0.0, 1.0]
+    with pytest.raises(ValueError, match="cluster id 3 is outside sampler.num_clusters=3"):
+        cluster_stats(torch.tensor([0, 3]), 3)
+
+
 def test_beta_schedules_start_with_the_expert():
     from caps_rl.config import BetaConfig
 
