@@ -30,7 +30,16 @@ SCHEMA_NAME = "continual_train_schema"
 
 BACKENDS = ("process", "ray")
 BETA_SCHEDULES = ("constant", "linear", "exponential")
-SAMPLERS = ("caps", "caps_no_agents", "caps_no_agents_map", "uniform", "endpoint", "anchor", "per")
+SAMPLERS = (
+    "caps",
+    "caps_no_agents",
+    "caps_no_agents_map",
+    "caps_oracle",
+    "uniform",
+    "endpoint",
+    "anchor",
+    "per",
+)
 WEIGHTINGS = ("inverse", "effective_number")
 UNLABELLED_MODES = ("cluster", "max")
 LOGGER_MODES = ("offline", "online", "disabled")
@@ -420,6 +429,15 @@ def validate(cfg: TrainConfig) -> None:
     s = cfg.sampler
     _choice("sampler.name", s.name, SAMPLERS)
     _number("sampler.num_clusters", s.num_clusters, 2, integer=True)
+    if s.name == "caps_oracle":
+        from caps_rl.clustering.oracle import ORACLE_CLUSTERS
+
+        if s.num_clusters < ORACLE_CLUSTERS:
+            raise ConfigError(
+                "sampler.num_clusters",
+                f"{s.num_clusters} is below the {ORACLE_CLUSTERS} (family, critical) clusters "
+                "of sampler.name=caps_oracle",
+            )
     _number("sampler.alpha", s.alpha, 0.0)
     _number("sampler.beta", s.beta, 0.0, 1.0)
     _choice("sampler.weighting", s.weighting, WEIGHTINGS)
@@ -440,7 +458,7 @@ def validate(cfg: TrainConfig) -> None:
     _number("sampler.per_eps", s.per_eps, 0.0, lo_open=True)
     m = cfg.model
     _choice("model.quantizer", m.quantizer, QUANTIZERS)
-    if s.name.startswith("caps"):
+    if sampler_needs_stage1(s.name):
         check_codes(m, s.num_clusters, f"for sampler={s.name}")
     if sel.enabled and not sampler_has_clusters(s.name):
         if sel.labeler == "sampler":
@@ -493,6 +511,14 @@ def sampler_has_clusters(name: str) -> bool:
     from caps_rl.clustering.registry import STRATEGIES
 
     return STRATEGIES[name][0] is not None
+
+
+def sampler_needs_stage1(name: str) -> bool:
+    """Whether sampler ``name``'s cluster ids are stage I codes (caps and its ablations; not the
+    k-means baselines, nor caps_oracle's privileged ids)."""
+    from caps_rl.clustering.registry import STRATEGIES
+
+    return STRATEGIES[name][0] == "vq"
 
 
 def check_codes(m: ModelConfig, num_clusters: int, why: str) -> None:

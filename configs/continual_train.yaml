@@ -74,7 +74,7 @@ buffer:
   capacity: 100000    # [samples] when full, the writer overwrites the oldest slot (round robin)
 
 sampler:
-  name: caps          # caps | caps_no_agents | caps_no_agents_map | uniform | endpoint | anchor | per
+  name: caps          # caps | caps_no_agents | caps_no_agents_map | caps_oracle | uniform | endpoint | anchor | per
   num_clusters: 64
   alpha: 1.0
   beta: 0.0

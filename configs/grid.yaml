@@ -44,3 +44,9 @@ variants:
   caps_cap3k: [sampler.name=caps, sampler.alpha=0.5, buffer.capacity=3000]
   uniform_cap3k_selective: [sampler.name=uniform, buffer.capacity=3000, collect.selective.enabled=true]
   caps_cap3k_selective: [sampler.name=caps, sampler.alpha=0.5, buffer.capacity=3000, collect.selective.enabled=true]
+  # issue 9, why CAPS does not win: the same CAPS sampler on privileged clusters, one per (family,
+  # expert-critical frame) pair (caps_rl/clustering/oracle.py): a stage I that separated the rare
+  # situations perfectly. Rare families are 7 % of a buffer; these ids raise them to 22 % of the draws
+  # at alpha 0.5 and 45 % at alpha 1, where the VQ's leave them at 7 %.
+  caps_oracle: [sampler.name=caps_oracle, sampler.alpha=0.5]
+  caps_oracle_alpha1: [sampler.name=caps_oracle, sampler.alpha=1.0]

@@ -7,6 +7,7 @@
 | `caps_no_agents_map` | CAPSPrioritizedSampler | VQ code, agents and map removed | ablation |
 | `endpoint` | CAPSPrioritizedSampler | k-means on first + last plan point | no |
 | `anchor` | CAPSPrioritizedSampler | k-means on the whole 3 s plan | no |
+| `caps_oracle` | CAPSPrioritizedSampler | privileged (family, critical) pair | no (control) |
 | `per` | PrioritizedSampler | (priority = per-sample imitation loss) | no |
 | `uniform` | RandomSampler | - | no |
 
@@ -44,6 +45,7 @@ STRATEGIES: dict[str, tuple[str | None, str | None]] = {
     "caps_no_agents_map": ("vq", "no_agents_map"),
     "endpoint": ("kmeans", "endpoint"),
     "anchor": ("kmeans", "anchor"),
+    "caps_oracle": ("oracle", "family_critical"),
     "per": (None, None),
     "uniform": (None, None),
 }
@@ -72,7 +74,7 @@ class SamplingStrategy:
 
     name: str
     sampler: Sampler
-    labels: str | None  # "vq" | "kmeans" | None
+    labels: str | None  # "vq" | "kmeans" | "oracle" | None
     variant: str | None  # stage I variant (vq) or k-means kind
     num_clusters: int = 64
     seed: int = 0
@@ -112,6 +114,10 @@ class SamplingStrategy:
             from caps_rl.clustering.caps import VQClusterer
 
             self.clusterer = VQClusterer(stage1_model, batch_size=batch_size)
+        elif self.labels == "oracle":
+            from caps_rl.clustering.oracle import OracleClusterer
+
+            self.clusterer = OracleClusterer(self.num_clusters)
         else:
             plans = stored_column(rb, "expert_plan")
             self.clusterer = KMeansClusterer(self.variant, self.num_clusters, self.seed).fit(plans)
@@ -143,6 +149,10 @@ class SamplingStrategy:
         if "kmeans" in state:
             self.clusterer = KMeansClusterer(self.variant, self.num_clusters, self.seed)
             self.clusterer.load_state_dict(state["kmeans"])
+        elif self.labels == "oracle":
+            from caps_rl.clustering.oracle import OracleClusterer
+
+            self.clusterer = OracleClusterer(self.num_clusters)
         elif self.labels == "vq" and stage1_model is not None:
             from caps_rl.clustering.caps import VQClusterer
 
@@ -177,6 +187,10 @@ def make_sampler(
     if not isinstance(num_clusters, int) or num_clusters < 1:
         raise ValueError(f"num_clusters must be a positive int, got {num_clusters!r}")
     labels, variant = STRATEGIES[name]
+    if labels == "oracle":
+        from caps_rl.clustering.oracle import OracleClusterer
+
+        OracleClusterer(num_clusters)  # enough clusters for every (family, critical) pair
     if labels is not None:
         from caps_rl.data.sampler import CAPSPrioritizedSampler
 

@@ -28,7 +28,13 @@ from typing import Any
 
 from omegaconf import MISSING, OmegaConf
 
-from caps_rl.config import ConfigError, ModelConfig, SamplerConfig, check_codes
+from caps_rl.config import (
+    ConfigError,
+    ModelConfig,
+    SamplerConfig,
+    check_codes,
+    sampler_needs_stage1,
+)
 from caps_rl.sim.perception import PERCEPTIONS, NoiseParams, noise_params, perception_kwargs
 
 COLLECT_SCHEMA = "collect_schema"
@@ -391,7 +397,7 @@ def validate_train_offline(cfg: TrainOfflineConfig) -> None:
             "model.quantizer",
             f"unknown value {cfg.model.quantizer!r}; valid: {', '.join(QUANTIZERS)}",
         )
-    if cfg.model.quantizer == "fsq" and cfg.sampler.name.startswith("caps"):
+    if cfg.model.quantizer == "fsq" and sampler_needs_stage1(cfg.sampler.name):
         # the VQ's n_codes is set to sampler.num_clusters; an FSQ grid cannot be: it must match
         check_codes(cfg.model, cfg.sampler.num_clusters, f"for sampler={cfg.sampler.name}")
     if cfg.sampler.alpha < 0 or cfg.sampler.beta < 0:

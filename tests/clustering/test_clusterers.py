@@ -125,12 +125,13 @@ def test_registry_builds_every_strategy():
         "caps_no_agents_map": (CAPSPrioritizedSampler, True, "no_agents_map"),
         "endpoint": (CAPSPrioritizedSampler, False, None),
         "anchor": (CAPSPrioritizedSampler, False, None),
+        "caps_oracle": (CAPSPrioritizedSampler, False, None),
         "per": (PrioritizedSampler, False, None),
         "uniform": (RandomSampler, False, None),
     }
     assert set(NAMES) == set(expected)
     for name, (cls, stage1, variant) in expected.items():
-        s = make_sampler(name, 100, num_clusters=8)
+        s = make_sampler(name, 100, num_clusters=8 if name != "caps_oracle" else 22)
         assert isinstance(s.sampler, cls), name
         assert s.needs_stage1 is stage1 and s.stage1_variant == variant, name
     enc = tiny_stage1_config("no_agents_map").encoder
@@ -160,6 +161,35 @@ def test_recluster_endpoint_rewrites_the_buffer_and_balances_draws(tmp_path):
     share = float((drawn == rare[0]).float().mean())
     assert 0.15 < share < 0.35  # ~1/4 (balanced), though it is 6 % of the data
     assert make_sampler("uniform", 10).recluster(rb) == {}
+
+
+def test_oracle_clusters_are_family_and_critical_and_balance_them(tmp_path):
+    from caps_rl.clustering.oracle import ORACLE_CLUSTERS
+
+    with pytest.raises(ValueError, match="sampler.num_clusters=8 is below the 22"):
+        make_sampler("caps_oracle", 10, num_clusters=8)
+    strategy = make_sampler("caps_oracle", 200, num_clusters=ORACLE_CLUSTERS)
+    rb = make_buffer(200, sampler=strategy.sampler, batch_size=4000, scratch_dir=tmp_path / "s")
+    td = synthetic_scenes(200)
+    td["meta", "family"] = torch.zeros(200, dtype=torch.long)  # cruise...
+    td["meta", "critical"] = torch.zeros(200, dtype=torch.bool)
+    td["meta", "family"][190:] = 6  # ...and 10 samples of one rare family, 4 of them critical
+    td["meta", "critical"][196:] = True
+    add_samples(rb, td)
+    assert strategy.label(td[:2]).tolist() == [-1, -1]  # before the first (re)clustering
+    stats = strategy.recluster(rb)
+    ids = stored_column(rb, "cluster_id").long()
+    assert set(ids[:190].tolist()) == {0}
+    assert ids[190:196].tolist() == [12] * 6 and ids[196:].tolist() == [13] * 4
+    assert stats["clusters_used"] == 3
+    drawn = rb.sample()["cluster_id"].long()
+    assert 0.29 < float((drawn == 13).float().mean()) < 0.38  # ~1/3 at alpha 1, 2 % of the data
+    lost = td[:1].clone()
+    lost["meta", "family"] = torch.full((1,), -1)  # a sample of no scenario: unlabelled
+    assert strategy.label(lost).tolist() == [-1]
+    restored = make_sampler("caps_oracle", 200, num_clusters=ORACLE_CLUSTERS)
+    restored.load_state_dict(strategy.state_dict())
+    assert torch.equal(restored.label(td), strategy.label(td))
 
 
 def test_per_priorities_follow_the_loss(tmp_path):

@@ -277,9 +277,9 @@ def test_non_finite_samples_are_refused_and_counted(tmp_path):
     assert 3 not in steps and 7 not in steps
 
 
-@pytest.mark.parametrize("sampler", ["caps", "endpoint", "per", "uniform"])
+@pytest.mark.parametrize("sampler", ["caps", "endpoint", "caps_oracle", "per", "uniform"])
 def test_resume_rebuilds_buffer_sampler_and_models(tmp_path, sampler):
-    over = {"sampler": {"name": sampler, "num_clusters": 8}}
+    over = {"sampler": {"name": sampler, "num_clusters": 22 if sampler == "caps_oracle" else 8}}
     tr = ContinualTrainer(tiny_cfg(tmp_path / "run", **over))
     tr._open_run_dir()
     for r in range(5):  # 100 samples into a capacity of 50: overwrite across rounds
@@ -305,6 +305,9 @@ def test_resume_rebuilds_buffer_sampler_and_models(tmp_path, sampler):
     tr2.rb.set_rng(torch.Generator().manual_seed(5))
     assert tr2.rb.sample(16).get("index").tolist() == draw  # sampler state restored exactly
     assert tr2.label(synthetic(4, episode=9)).tolist() == tr.label(synthetic(4, episode=9)).tolist()
+    if sampler == "caps_oracle":  # the ids are the (family, critical) pairs of the samples
+        family = tr2.rb.storage.get(torch.arange(50)).get(("meta", "family"))
+        assert after["cluster_id"] == (2 * family).tolist()
 
 
 def test_a_crash_mid_round_leaves_the_last_complete_round(tmp_path):
