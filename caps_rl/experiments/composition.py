@@ -100,6 +100,112 @@ def cluster_alignment(
     }
 
 
+FSQ_LEVELS = {64: (4, 4, 4), 16: (4, 4), 8: (2, 4)}  # an FSQ grid for each supported code count
+
+
+def parse_fit(spec: str) -> dict:
+    """``STEPSxBATCH:QUANTIZER:CODES`` (e.g. ``600x32:vq:64``) -> the fit's settings; ValueError
+    naming the spec otherwise."""
+    try:
+        size, quantizer, codes = spec.split(":")
+        steps, batch = (int(x) for x in size.split("x"))
+        codes = int(codes)
+    except ValueError:
+        raise ValueError(
+            f"fit={spec!r}: expected STEPSxBATCH:vq|fsq:CODES, e.g. 600x32:vq:64"
+        ) from None
+    if steps < 1 or batch < 1 or quantizer not in ("vq", "fsq"):
+        raise ValueError(f"fit={spec!r}: steps and batch >= 1, quantizer vq or fsq")
+    if codes < 2 or (quantizer == "fsq" and codes not in FSQ_LEVELS):
+        raise ValueError(f"fit={spec!r}: codes >= 2 (fsq: one of {sorted(FSQ_LEVELS)})")
+    return {
+        "spec": spec,
+        "steps": steps,
+        "batch_size": batch,
+        "quantizer": quantizer,
+        "codes": codes,
+    }
+
+
+def fit_alignment(run_dir: str, spec: str, seed: int = 0, round_idx: int | None = None) -> dict:
+    """Fit a fresh stage I (the run's model sizes; ``spec``'s steps, batch, quantiser and code
+    count) on uniform draws from the run's buffer, label it, and report `cluster_alignment`: would
+    a stage I of these settings separate the rare situations of this buffer?"""
+    import time
+    from dataclasses import replace
+
+    from caps_rl.clustering.caps import VQClusterer
+    from caps_rl.data.buffer import make_buffer
+    from caps_rl.models.planner import Stage1Config, Stage1Model
+    from caps_rl.train.stage1 import run_stage1
+
+    fit = parse_fit(spec)
+    buf = open_run_buffer(run_dir, round_idx)
+    samples = buf.samples()
+    m, k = buf.config.model, fit["codes"]
+    fsq = replace(m.fsq, levels=FSQ_LEVELS[k]) if fit["quantizer"] == "fsq" else m.fsq
+    torch.manual_seed(seed)
+    model = Stage1Model(
+        Stage1Config.variant(
+            "caps",
+            encoder=replace(m.encoder, use_future=True),
+            decoder=m.decoder,
+            vq=replace(m.vq, n_codes=k),
+            vq_weight=m.vq_weight,
+            quantizer=fit["quantizer"],
+            fsq=fsq,
+        )
+    )
+    rb = make_buffer(buf.n, batch_size=fit["batch_size"])
+    rb.extend(samples)
+    t0 = time.perf_counter()
+    stats = run_stage1(
+        model,
+        rb,
+        {
+            "steps": fit["steps"],
+            "batch_size": fit["batch_size"],
+            "seed": seed,
+            "relabel": False,
+            "progress": False,
+        },
+    )
+    model.eval()
+    ids = VQClusterer(model, batch_size=512).assign(samples).long()
+    family = buf.column(("meta", "family")).long()
+    critical = buf.column(("meta", "critical"), fill=0).bool()
+    return {
+        "run_dir": buf.run_dir,
+        "fit": fit,
+        "seed": seed,
+        "samples": buf.n,
+        "loss_last": stats.get("loss_last"),
+        "perplexity": float(stats["perplexity"]),
+        "codes_used": int(torch.unique(ids[ids >= 0]).numel()),
+        "fit_s": time.perf_counter() - t0,
+        **cluster_alignment(ids, family, critical, k),
+    }
+
+
+def alignment_table(rows: list[dict]) -> str:
+    """A markdown table of `fit_alignment` rows (and of the runs' own ids, ``fit`` None)."""
+    head = (
+        "| run | stage I | codes used | max rare share of a cluster | rare draws at alpha 0 / 0.5 "
+        "/ 1 | critical draws at alpha 0 / 0.5 / 1 |"
+    )
+    lines = [head, "| --- | --- | ---: | ---: | ---: | ---: |"]
+    for r in rows:
+        d = r["draws"].values()
+        lines.append(
+            f"| {os.path.basename(r['run_dir'])} | {r['fit']['spec'] if r.get('fit') else 'own'} "
+            f"| {r.get('codes_used', r.get('clusters_used', '-'))} "
+            f"| {_pct(r['max_cluster_rare_share'])} "
+            f"| {' / '.join(_pct(x['rare_share']) for x in d) or '-'} "
+            f"| {' / '.join(_pct(x['critical_share']) for x in d) or '-'} |"
+        )
+    return "\n".join(lines)
+
+
 def composition_table(rows: list[dict]) -> str:
     """A markdown table of `run_composition` rows."""
     head = (
@@ -124,4 +230,11 @@ def _pct(x: float | None) -> str:
     return "-" if x is None else f"{100 * x:.1f} %"
 
 
-__all__ = ["cluster_alignment", "composition_table", "run_composition"]
+__all__ = [
+    "alignment_table",
+    "cluster_alignment",
+    "composition_table",
+    "fit_alignment",
+    "parse_fit",
+    "run_composition",
+]

@@ -88,3 +88,18 @@ def test_tiny_selective_capture_run_with_a_uniform_sampler(tmp_path):
     assert "| run | sampler | selective |" in res.stdout
     bad = run_tool("buffer_composition.py", f"runs={tmp_path / 'nothing'}")
     assert bad.returncode == 2 and "nothing" in bad.stderr
+
+    # a fresh stage I of other settings fitted on the same buffer: its alignment, per spec
+    out = run_dir.parent / "fits.json"
+    res = run_tool(
+        "buffer_composition.py", f"runs={run_dir}", "fit=3x8:vq:8,3x8:fsq:8", f"output={out}"
+    )
+    assert res.returncode == 0, res.stderr[-3000:]
+    fits = json.loads(out.read_text())
+    assert [r["fit"]["quantizer"] for r in fits] == ["vq", "fsq"]
+    for r in fits:
+        assert r["samples"] == summary["buffer_size"] and 1 <= r["codes_used"] <= 8
+        assert r["draws"]["alpha_0.0"]["rare_share"] == pytest.approx(row["rare_share"])
+    assert "| run | stage I |" in res.stdout and "3x8:fsq:8" in res.stdout
+    bad = run_tool("buffer_composition.py", f"runs={run_dir}", "fit=3x8:fsq:7")
+    assert bad.returncode == 2 and "fit='3x8:fsq:7'" in bad.stderr
