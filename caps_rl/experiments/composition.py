@@ -195,13 +195,11 @@ def alignment_table(rows: list[dict]) -> str:
     )
     lines = [head, "| --- | --- | ---: | ---: | ---: | ---: |"]
     for r in rows:
-        d = r["draws"].values()
         lines.append(
             f"| {os.path.basename(r['run_dir'])} | {r['fit']['spec'] if r.get('fit') else 'own'} "
             f"| {r.get('codes_used', r.get('clusters_used', '-'))} "
-            f"| {_pct(r['max_cluster_rare_share'])} "
-            f"| {' / '.join(_pct(x['rare_share']) for x in d) or '-'} "
-            f"| {' / '.join(_pct(x['critical_share']) for x in d) or '-'} |"
+            f"| {_pct(r['max_cluster_rare_share'])} | {_draw_shares(r, 'rare_share')} "
+            f"| {_draw_shares(r, 'critical_share')} |"
         )
     return "\n".join(lines)
 
@@ -215,15 +213,19 @@ def composition_table(rows: list[dict]) -> str:
     lines = [head, "| --- | --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: |"]
     for r in rows:
         ent = r["cluster_entropy"]
-        draws = " / ".join(_pct(d["rare_share"]) for d in r["draws"].values()) or "-"
         lines.append(
             f"| {os.path.basename(r['run_dir'])} | {r['sampler']} | {r['selective']} "
             f"| {r['samples']} / {r['capacity']} | {100 * (r['rare_share'] or 0):.1f} % "
             f"| {'-' if ent is None else f'{ent:.2f}'} "
             f"| {'-' if ent is None else f'{math.exp(ent):.1f}'} | {r['clusters_used']} "
-            f"| {_pct(r['max_cluster_rare_share'])} | {draws} |"
+            f"| {_pct(r['max_cluster_rare_share'])} | {_draw_shares(r, 'rare_share')} |"
         )
     return "\n".join(lines)
+
+
+def _draw_shares(row: dict, key: str) -> str:
+    """``key``'s share of the draws at alpha 0 / 0.5 / 1, as percentages."""
+    return " / ".join(_pct(d[key]) for d in row["draws"].values()) or "-"
 
 
 def _pct(x: float | None) -> str:
