@@ -649,7 +649,7 @@ def write_report(results_dir: str | Path, preset: str, docs: str | Path) -> dict
         "",
         table3(bench),
         "",
-        "## CAPS settings on val (the choice for Table I is made here)",
+        "## CAPS settings on val, and the attempts to make CAPS win (Table I's choice is made here)",
         "",
         settings_table(val),
         "",
