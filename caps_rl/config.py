@@ -16,7 +16,7 @@ from __future__ import annotations
 import math
 import os
 import re
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 from caps_rl.models.decoder import DecoderConfig
@@ -519,6 +519,22 @@ def sampler_needs_stage1(name: str) -> bool:
     from caps_rl.clustering.registry import STRATEGIES
 
     return STRATEGIES[name][0] == "vq"
+
+
+def stage1_config(m: ModelConfig, variant: str = "caps", n_codes: int | None = None):
+    """The `Stage1Config` of the shared model sizes: the encoder with hindsight futures, ``m``'s
+    decoder and quantiser; ``n_codes`` overrides the VQ's code count (None: ``m.vq.n_codes``)."""
+    from caps_rl.models.planner import Stage1Config
+
+    return Stage1Config.variant(
+        variant,
+        encoder=replace(m.encoder, use_future=True),
+        decoder=m.decoder,
+        vq=m.vq if n_codes is None else replace(m.vq, n_codes=n_codes),
+        vq_weight=m.vq_weight,
+        quantizer=m.quantizer,
+        fsq=m.fsq,
+    )
 
 
 def check_codes(m: ModelConfig, num_clusters: int, why: str) -> None:

@@ -135,8 +135,9 @@ def fit_alignment(run_dir: str, spec: str, seed: int = 0, round_idx: int | None 
     from dataclasses import replace
 
     from caps_rl.clustering.caps import VQClusterer
+    from caps_rl.config import stage1_config
     from caps_rl.data.buffer import make_buffer
-    from caps_rl.models.planner import Stage1Config, Stage1Model
+    from caps_rl.models.planner import Stage1Model
     from caps_rl.train.stage1 import run_stage1
 
     fit = parse_fit(spec)
@@ -146,15 +147,7 @@ def fit_alignment(run_dir: str, spec: str, seed: int = 0, round_idx: int | None 
     fsq = replace(m.fsq, levels=FSQ_LEVELS[k]) if fit["quantizer"] == "fsq" else m.fsq
     torch.manual_seed(seed)
     model = Stage1Model(
-        Stage1Config.variant(
-            "caps",
-            encoder=replace(m.encoder, use_future=True),
-            decoder=m.decoder,
-            vq=replace(m.vq, n_codes=k),
-            vq_weight=m.vq_weight,
-            quantizer=fit["quantizer"],
-            fsq=fsq,
-        )
+        stage1_config(replace(m, quantizer=fit["quantizer"], fsq=fsq), "caps", n_codes=k)
     )
     rb = make_buffer(buf.n, batch_size=fit["batch_size"])
     rb.extend(samples)
@@ -188,7 +181,7 @@ def fit_alignment(run_dir: str, spec: str, seed: int = 0, round_idx: int | None 
 
 
 def alignment_table(rows: list[dict]) -> str:
-    """A markdown table of `fit_alignment` rows (and of the runs' own ids, ``fit`` None)."""
+    """A markdown table of `fit_alignment` rows."""
     head = (
         "| run | stage I | codes used | max rare share of a cluster | rare draws at alpha 0 / 0.5 "
         "/ 1 | critical draws at alpha 0 / 0.5 / 1 |"
@@ -196,8 +189,7 @@ def alignment_table(rows: list[dict]) -> str:
     lines = [head, "| --- | --- | ---: | ---: | ---: | ---: |"]
     for r in rows:
         lines.append(
-            f"| {os.path.basename(r['run_dir'])} | {r['fit']['spec'] if r.get('fit') else 'own'} "
-            f"| {r.get('codes_used', r.get('clusters_used', '-'))} "
+            f"| {os.path.basename(r['run_dir'])} | {r['fit']['spec']} | {r['codes_used']} "
             f"| {_pct(r['max_cluster_rare_share'])} | {_draw_shares(r, 'rare_share')} "
             f"| {_draw_shares(r, 'critical_share')} |"
         )

@@ -26,6 +26,8 @@ CAPTURE_ROWS = {
     "uniform_cap3k_selective": ("uniform", "selective", "uniform_cap3k"),
     "caps_cap3k_selective": ("caps", "selective", "caps_cap3k"),
 }
+# variants with a table of their own, kept out of the val settings table
+OWN_TABLE_ROWS = (set(QUANTIZER_ROWS) - {"caps"}) | set(CAPTURE_ROWS)
 COMPOSITION_DIR = (
     "composition"  # results/<preset>/composition/*.json: scripts/buffer_composition.py
 )
@@ -299,9 +301,7 @@ def settings_table(val_summary: Mapping) -> str:
             _fmt(s[v].get("sr_vs_uniform")),
         ]
         for v in sorted(s)
-        if (v.startswith("caps") or v.startswith("uniform"))
-        and v not in QUANTIZER_ROWS.keys() - {"caps"}
-        and v not in CAPTURE_ROWS
+        if (v.startswith("caps") or v.startswith("uniform")) and v not in OWN_TABLE_ROWS
     ]
     head = [
         "variant (val)",
@@ -400,11 +400,8 @@ def capture_table(val_summary: Mapping, cells: Iterable[Mapping], composition: M
     s, groups = val_summary["samplers"], _by_variant(cells, "val")
     rows = []
     for v, (sampler, capture, plain) in CAPTURE_ROWS.items():
-        comp = [
-            composition[f"{v}_seed{c['cell']['seed']}"]
-            for c in groups.get(v, [])
-            if f"{v}_seed{c['cell']['seed']}" in composition
-        ]
+        runs = (f"{v}_seed{c['cell']['seed']}" for c in groups.get(v, []))
+        comp = [composition[r] for r in runs if r in composition]
 
         def mean(key: str, comp=comp, fmt: str = ".3g") -> str:
             vals = [r[key] for r in comp if r.get(key) is not None]

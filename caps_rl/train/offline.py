@@ -34,6 +34,7 @@ from caps_rl.config import (
     SamplerConfig,
     check_codes,
     sampler_needs_stage1,
+    stage1_config,
 )
 from caps_rl.sim.perception import PERCEPTIONS, NoiseParams, noise_params, perception_kwargs
 
@@ -420,21 +421,13 @@ def _model_configs(cfg: TrainOfflineConfig, variant: str | None):
     """(Stage1Config or None, PlannerConfig) from the shared model sizes."""
     from dataclasses import replace
 
-    from caps_rl.models.planner import PlannerConfig, Stage1Config
+    from caps_rl.models.planner import PlannerConfig
 
     m = cfg.model
     planner_cfg = PlannerConfig(encoder=replace(m.encoder, use_future=False), decoder=m.decoder)
     stage1_cfg = None
     if variant is not None:
-        stage1_cfg = Stage1Config.variant(
-            variant,
-            encoder=replace(m.encoder, use_future=True),
-            decoder=m.decoder,
-            vq=replace(m.vq, n_codes=cfg.sampler.num_clusters),
-            vq_weight=m.vq_weight,
-            quantizer=m.quantizer,
-            fsq=m.fsq,
-        )
+        stage1_cfg = stage1_config(m, variant, n_codes=cfg.sampler.num_clusters)
     return stage1_cfg, planner_cfg
 
 

@@ -51,7 +51,15 @@ import numpy as np
 import torch
 from tensordict import TensorDictBase
 
-from caps_rl.config import CHECKPOINT_MARKER, TrainConfig, as_dict, beta_at, check_resume, to_config
+from caps_rl.config import (
+    CHECKPOINT_MARKER,
+    TrainConfig,
+    as_dict,
+    beta_at,
+    check_resume,
+    stage1_config,
+    to_config,
+)
 from caps_rl.sim.perception import perception_kwargs
 from caps_rl.stops import StopGuard, StopRequested
 
@@ -480,7 +488,7 @@ class ContinualTrainer:
                 _make_strategy(self.cfg).sampler.loads(folder)  # a fresh sampler, thrown away
 
     def _build(self) -> None:
-        from caps_rl.models.planner import Planner, PlannerConfig, Stage1Config, Stage1Model
+        from caps_rl.models.planner import Planner, PlannerConfig, Stage1Model
         from caps_rl.train.common import make_ema, make_optimizer
 
         cfg = self.cfg
@@ -505,15 +513,7 @@ class ContinualTrainer:
         # a sampler without cluster ids of its own gets a CAPS stage I for selective capture only
         self.capture_stage1 = self.capture is not None and self.strategy.labels is None
         if self.strategy.needs_stage1 or self.capture_stage1:
-            s1 = Stage1Config.variant(
-                self.strategy.stage1_variant or "caps",
-                encoder=replace(m.encoder, use_future=True),
-                decoder=m.decoder,
-                vq=m.vq,
-                vq_weight=m.vq_weight,
-                quantizer=m.quantizer,
-                fsq=m.fsq,
-            )
+            s1 = stage1_config(m, self.strategy.stage1_variant or "caps")
             self.stage1_model = Stage1Model(s1).to(self.device)
             self.stage1_opt = make_optimizer(self.stage1_model, cfg.stage1)
 
