@@ -139,15 +139,15 @@ def test_reset_replays_the_episode():
 def test_intersection_does_not_leak_into_other_families():
     specs = [ScenarioSpec("cruise", SEED), ScenarioSpec("roundabout", SEED)]
     ref = [_rollout(spec, 15) for spec in specs]
-    before = {k: IDMVehicle.__dict__[k] for k in ("DISTANCE_WANTED", "COMFORT_ACC_MAX")}
+    before = {k: v for k, v in vars(IDMVehicle).items() if k.isupper()}  # its constants
     _rollout(ScenarioSpec("intersection", SEED), 15)
-    assert {k: IDMVehicle.__dict__[k] for k in before} == before
+    assert {k: v for k, v in vars(IDMVehicle).items() if k.isupper()} == before
     IntersectionEnv()  # a raw highway-env intersection overwrites IDMVehicle class attributes
     try:
         assert IDMVehicle.DISTANCE_WANTED == 7
         again = [_rollout(spec, 15) for spec in specs]
     finally:
-        for k, v in before.items():
+        for k, v in before.items():  # all of them: COMFORT_ACC_MIN leaked into later tests
             setattr(IDMVehicle, k, v)
     assert all(_same(a, b) for a, b in zip(ref, again, strict=True))
 
