@@ -49,6 +49,7 @@ from highway_env.vehicle.kinematics import Vehicle
 from highway_env.vehicle.objects import RoadObject
 
 from caps_rl.sim import events as ev
+from caps_rl.sim import neighbours
 
 # ----------------------------------------------------------------------------- constants
 COMMON_FAMILIES = ("cruise", "dense")
@@ -584,6 +585,7 @@ class Scenario:
         env._make_road()
         road = env.road
         _accelerate(road.network)
+        neighbours.install(road)
         if not self._armed:
             lane_index = next(iter(road.network.lanes_dict()))
             lane = road.network.get_lane(lane_index)
@@ -653,7 +655,8 @@ class Scenario:
         with _pinned_idm():
             env.time += DT
             env.action_type.act(action)
-            road.act()
+            with road.neighbour_vehicles.frozen():
+                road.act()
             for e in self.events:
                 e.after_act(self)
             for v in road.vehicles:  # no reversing for anybody
@@ -1324,7 +1327,8 @@ def _build_intersection(scn: Scenario, road: Road, rng) -> _Layout:
     for v in road.vehicles:
         v.check_collisions = False  # traffic does not crash into traffic (see _assign_ids)
     for _ in range(20):  # 2 s warm-up, traffic only
-        road.act()
+        with road.neighbour_vehicles.frozen():
+            road.act()
         road.step(DT)
     env._spawn_vehicle(
         60.0, spawn_probability=1.0, go_straight=True, position_deviation=0.1, speed_deviation=0.0
