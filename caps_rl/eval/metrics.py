@@ -284,6 +284,20 @@ def episode_metrics(log: EpisodeLog) -> dict:
     }
 
 
+# the discrete outcome of a row: what two runs of one scenario must agree on, whatever the float
+# rounding of the planner (a batched matrix product is not bit-equal to a batch of one)
+OUTCOME_KEYS = (
+    "status",
+    "success",
+    "completed",
+    "timeout",
+    "vehicle_collisions",
+    "static_collisions",
+    "offroad",
+    "steps",
+)
+
+
 def error_row(family: str, seed: int, policy: str, error: str) -> dict:
     """Row for a scenario that raised: it scores DS 0 and is a failure, and carries the message."""
     return {

@@ -248,18 +248,6 @@ def test_planner_checkpoint_drives_closed_loop(tmp_path):
     assert row["policy"] == "checkpoint" and row["steps"] > 0
 
 
-DISCRETE = (
-    "status",
-    "success",
-    "completed",
-    "timeout",
-    "vehicle_collisions",
-    "static_collisions",
-    "offroad",
-    "steps",
-)
-
-
 def test_lockstep_batches_the_planner_and_keeps_every_outcome(tmp_path):
     """Several scenarios in lock-step (one batched planner call per replan) give the outcomes of
     running them one by one; only the last float bits of the continuous figures may move (the
@@ -281,7 +269,7 @@ def test_lockstep_batches_the_planner_and_keeps_every_outcome(tmp_path):
     assert together == again
     for a, b in zip(one_by_one, together, strict=True):
         assert a["status"] == "ok", a.get("traceback")
-        assert {k: a[k] for k in DISCRETE} == {k: b[k] for k in DISCRETE}
+        assert {k: a[k] for k in m.OUTCOME_KEYS} == {k: b[k] for k in m.OUTCOME_KEYS}
         for k in ("ds", "rc", "efficiency"):
             assert b[k] == pytest.approx(a[k], rel=1e-5, abs=1e-6), k
 
