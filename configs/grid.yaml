@@ -50,3 +50,7 @@ variants:
   # at alpha 0.5 and 45 % at alpha 1, where the VQ's leave them at 7 %.
   caps_oracle: [sampler.name=caps_oracle, sampler.alpha=0.5]
   caps_oracle_alpha1: [sampler.name=caps_oracle, sampler.alpha=1.0]
+  # issue 9's open question: does a larger planner turn the oracle's trade into a gain? The bench budget
+  # with every width of the run's model doubled (129k parameters against 36k), uniform against caps_oracle
+  uniform_d64: [sampler.name=uniform, model.encoder.d_model=64, model.encoder.dim_feedforward=128, model.decoder.hidden=64, model.decoder.target_hidden=64]
+  caps_oracle_d64: [sampler.name=caps_oracle, sampler.alpha=0.5, model.encoder.d_model=64, model.encoder.dim_feedforward=128, model.decoder.hidden=64, model.decoder.target_hidden=64]
