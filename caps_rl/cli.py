@@ -34,4 +34,18 @@ def parse_key_values(
     return cfg
 
 
-__all__ = ["parse_key_values"]
+def parse_families(value: str, key: str = "families") -> list[str]:
+    """``all`` or a comma list of scenario family names -> the names; bad ones exit naming them."""
+    from caps_rl.sim.scenarios import FAMILIES
+
+    names = list(FAMILIES) if value == "all" else str(value).split(",")
+    bad = [f for f in names if f not in FAMILIES]
+    if bad:
+        raise SystemExit(
+            f"{key}={value!r}: unknown families {bad}; valid: all or a comma list of "
+            f"{list(FAMILIES)}"
+        )
+    return names
+
+
+__all__ = ["parse_families", "parse_key_values"]

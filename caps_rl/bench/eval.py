@@ -31,7 +31,7 @@ from pathlib import Path
 
 from caps_rl.bench.report import machine_info, markdown_table
 from caps_rl.bench.timing import interleaved, ratio, summary
-from caps_rl.cli import parse_key_values
+from caps_rl.cli import parse_families, parse_key_values
 from caps_rl.eval.metrics import OUTCOME_KEYS
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -58,13 +58,7 @@ def parse_args(argv: list[str]) -> dict:
     if not batches or min(batches) < 1:
         raise SystemExit(f"batches={cfg['batches']!r}: a comma list of ints >= 1")
     cfg["batches"] = sorted(set(batches))
-    from caps_rl.sim.scenarios import FAMILIES
-
-    fams = list(FAMILIES) if cfg["families"] == "all" else str(cfg["families"]).split(",")
-    bad = [f for f in fams if f not in FAMILIES]
-    if bad or not fams:
-        raise SystemExit(f"families={cfg['families']!r}; valid: all or a comma list of {FAMILIES}")
-    cfg["families"] = fams
+    cfg["families"] = parse_families(cfg["families"])
     path = Path(cfg["checkpoint"])
     cfg["checkpoint"] = str(path if path.is_absolute() else ROOT / path)
     if not Path(cfg["checkpoint"]).is_file():
@@ -75,41 +69,27 @@ def parse_args(argv: list[str]) -> dict:
 def bench_specs(suite_name: str, per_family: int, families=None) -> list:
     """The first `per_family` scenarios of each of `families` (default all) in the suite, in the
     suite's order."""
-    from caps_rl.sim.scenarios import suite
+    from caps_rl.eval.report import select_specs
 
     try:
-        specs = suite(suite_name)
-    except (KeyError, ValueError) as exc:
+        specs = select_specs(suite_name, families)
+    except ValueError as exc:
         raise SystemExit(f"suite={suite_name!r}: {exc}") from None
     seen: dict[str, int] = {}
     out = []
     for spec in specs:
-        if families is not None and spec.family not in families:
-            continue
-        if seen.get(spec.family, 0) < per_family:
-            seen[spec.family] = seen.get(spec.family, 0) + 1
+        seen[spec.family] = seen.get(spec.family, 0) + 1
+        if seen[spec.family] <= per_family:
             out.append(spec)
     return out
-
-
-@contextmanager
-def highway_env_neighbours() -> Iterator[None]:
-    """Every neighbour query takes highway-env's own path while the block runs (today's)."""
-    from caps_rl.sim.neighbours import NeighbourSearch
-
-    frozen = NeighbourSearch.frozen
-    NeighbourSearch.frozen = lambda self: nullcontext()
-    try:
-        yield
-    finally:
-        NeighbourSearch.frozen = frozen
 
 
 def run_case(specs: list, checkpoint: str, batch: int, today: bool = False) -> list[dict]:
     """The rows of one pass over `specs`, in this process (`today`: highway-env's search)."""
     from caps_rl.eval.closed_loop import run_suite
+    from caps_rl.sim.neighbours import highway_env_search
 
-    with highway_env_neighbours() if today else nullcontext():
+    with highway_env_search() if today else nullcontext():
         return run_suite(
             specs,
             "checkpoint",

@@ -17,10 +17,10 @@ import time
 import numpy as np
 
 from caps_rl.bench.timing import Stopwatch
-from caps_rl.cli import parse_key_values
+from caps_rl.cli import parse_families, parse_key_values
 from caps_rl.sim.control import Tracker, plan_to_world
 from caps_rl.sim.expert import Expert
-from caps_rl.sim.scenarios import FAMILIES, Scenario, ScenarioSpec
+from caps_rl.sim.scenarios import Scenario, ScenarioSpec
 
 DEFAULTS = {"families": "all", "seeds": 3, "seed0": 1_000_000, "max_steps": 200, "output": ""}
 REPLAN_EVERY = 2  # [steps] 0.2 s between plans
@@ -28,11 +28,7 @@ REPLAN_EVERY = 2  # [steps] 0.2 s between plans
 
 def parse_args(argv: list[str]) -> dict:
     cfg = parse_key_values(argv, DEFAULTS, minimum={"seeds": 1, "max_steps": 1, "seed0": 0})
-    fams = list(FAMILIES) if cfg["families"] == "all" else cfg["families"].split(",")
-    bad = [f for f in fams if f not in FAMILIES]
-    if bad:
-        raise SystemExit(f"unknown families {bad}; valid: all or a comma list of {list(FAMILIES)}")
-    cfg["families"] = fams
+    cfg["families"] = parse_families(cfg["families"])
     return cfg
 
 

@@ -15,7 +15,7 @@ every vehicle's trajectory, bit for bit, in every family.
 from __future__ import annotations
 
 from collections.abc import Iterator
-from contextlib import contextmanager
+from contextlib import contextmanager, nullcontext
 
 from highway_env.road.road import LaneIndex, Road
 from highway_env.vehicle.objects import Landmark
@@ -109,3 +109,21 @@ def install(road: Road) -> NeighbourSearch:
     search = NeighbourSearch(road)
     road.neighbour_vehicles = search
     return search
+
+
+def act(road: Road) -> None:
+    """`road.act()` with every neighbour query answered from the frozen projections."""
+    with road.neighbour_vehicles.frozen():
+        road.act()
+
+
+@contextmanager
+def highway_env_search() -> Iterator[None]:
+    """While the block runs, every road's queries take highway-env's own path (the baseline the
+    frozen search is compared with: bench_eval's `today`, the bit-equality tests)."""
+    frozen = NeighbourSearch.frozen
+    NeighbourSearch.frozen = lambda self: nullcontext()
+    try:
+        yield
+    finally:
+        NeighbourSearch.frozen = frozen

@@ -655,8 +655,7 @@ class Scenario:
         with _pinned_idm():
             env.time += DT
             env.action_type.act(action)
-            with road.neighbour_vehicles.frozen():
-                road.act()
+            neighbours.act(road)
             for e in self.events:
                 e.after_act(self)
             for v in road.vehicles:  # no reversing for anybody
@@ -1327,8 +1326,7 @@ def _build_intersection(scn: Scenario, road: Road, rng) -> _Layout:
     for v in road.vehicles:
         v.check_collisions = False  # traffic does not crash into traffic (see _assign_ids)
     for _ in range(20):  # 2 s warm-up, traffic only
-        with road.neighbour_vehicles.frozen():
-            road.act()
+        neighbours.act(road)
         road.step(DT)
     env._spawn_vehicle(
         60.0, spawn_probability=1.0, go_straight=True, position_deviation=0.1, speed_deviation=0.0

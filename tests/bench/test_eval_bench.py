@@ -5,10 +5,8 @@ from __future__ import annotations
 import pytest
 
 from caps_rl.bench import eval as bench_eval
-from caps_rl.sim.neighbours import NeighbourSearch
+from caps_rl.sim.neighbours import NeighbourSearch, highway_env_search
 from caps_rl.sim.scenarios import Scenario, ScenarioSpec
-
-CHECKPOINT = "results/bench/uniform_seed0.planner.pt"  # committed with the bench grid
 
 
 def test_a_tiny_run_compares_today_with_batches_and_splits_the_time():
@@ -42,7 +40,7 @@ def test_today_takes_highway_envs_neighbour_search(monkeypatch):
 
     monkeypatch.setattr(NeighbourSearch, "__call__", spy)
     s = Scenario(ScenarioSpec("dense", 5))
-    with bench_eval.highway_env_neighbours():
+    with highway_env_search():
         s.step(0.0, 0.0)
     assert answered and not any(answered)
     answered.clear()

@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import contextlib
-
 import numpy as np
 import pytest
 from highway_env.road.road import Road
@@ -44,8 +42,8 @@ def test_trajectories_equal_with_and_without_the_frozen_search(family, monkeypat
     fast = _rollout(spec)
     assert not plain_calls  # every query of a step was answered from the frozen projections
 
-    monkeypatch.setattr(neighbours.NeighbourSearch, "frozen", lambda self: contextlib.nullcontext())
-    plain = _rollout(spec)
+    with neighbours.highway_env_search():
+        plain = _rollout(spec)
     assert len(plain_calls) > STEPS  # every query took highway-env's path
     assert fast == plain
 
