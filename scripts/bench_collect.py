@@ -1,7 +1,7 @@
 """Collection throughput against raw stepping and raw stepping + the expert's label, one run.
 
     python scripts/bench_collect.py [episodes=24] [model=run|full] [envs=4] [ray=true]
-                                    [output=bench_collect.json]
+                                    [repeats=3] [output=bench_collect.json]
 
 What each figure is and how it is measured: `caps_rl.bench.collect` (the benchmark itself).
 """
