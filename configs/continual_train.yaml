@@ -19,7 +19,7 @@ rounds: 3
 run_dir: runs/continual
 resume: null          # null: resume if run_dir has a checkpoint; true: must; false: must not
 seed: 0
-device: cpu
+device: cpu           # stages I, II, relabelling; collection workers' planner (process backend)
 threads: 1            # torch threads of the trainer (0: torch default); 1 is fastest on shared cores
 progress: true
 keep_checkpoints: 2

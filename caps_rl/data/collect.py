@@ -98,9 +98,12 @@ class MixedPolicy(TensorDictModuleBase):
     replay the (zero) expert plan and never reach the planner.
     """
 
-    def __init__(self, planner_cfg: Any | None = None, weights: Any | None = None) -> None:
+    def __init__(
+        self, planner_cfg: Any | None = None, weights: Any | None = None, device: str = "cpu"
+    ) -> None:
         super().__init__()
         self.planner_cfg = planner_cfg
+        self.device = torch.device(device)  # where the planner runs; frames stay on the CPU
         self.weights = weights if weights is not None else {}
         self.version = 0
         self.planner: Planner | None = None  # built at the first learner frame
@@ -119,7 +122,7 @@ class MixedPolicy(TensorDictModuleBase):
                 "a learner-driven episode reached a collector built without planner_cfg"
             )
         if self.planner is None:
-            self.planner = Planner(self.planner_cfg).eval()
+            self.planner = Planner(self.planner_cfg).eval().to(self.device)
         if version != self.version:
             try:
                 state = self.weights[version]
@@ -146,15 +149,18 @@ class MixedPolicy(TensorDictModuleBase):
             versions = flat.get(VERSION_KEY).reshape(-1)
             for version in torch.unique(versions[learner]).tolist():
                 idx = (learner & (versions == version)).nonzero().squeeze(-1)
-                action[idx] = self._planner(int(version)).plan(scene[idx]).to(action)
+                plan = self._planner(int(version)).plan(scene[idx].to(self.device))
+                action[idx] = plan.to(action)
         tensordict.set("action", action.reshape(*batch, *action.shape[1:]))
         return tensordict
 
 
-def make_policy(planner_cfg: Any | None = None, weights: Any | None = None) -> MixedPolicy:
+def make_policy(
+    planner_cfg: Any | None = None, weights: Any | None = None, device: str = "cpu"
+) -> MixedPolicy:
     """Policy factory of a worker (picklable through `functools.partial`)."""
     worker_init()
-    return MixedPolicy(planner_cfg, weights)
+    return MixedPolicy(planner_cfg, weights, device)
 
 
 class RayWeights:
@@ -550,8 +556,20 @@ class CollectConfig:
         None  # cap on the scenarios' time limits [s] (smoke runs); None: theirs
     )
     progress: bool = True
+    # where the learner's plans are computed in the workers (cpu, cuda[:n], mps); the env, the
+    # expert and the frames stay on the CPU. Ray's remote collectors are given no GPU: cpu only.
+    device: str = "cpu"
 
     def __post_init__(self) -> None:
+        if not isinstance(self.device, str) or not (
+            self.device == "cpu" or self.device.startswith(("cuda", "mps"))
+        ):
+            raise ValueError(f"collect.device={self.device!r}; valid: cpu, cuda[:n], mps")
+        if self.backend == "ray" and self.device != "cpu":
+            raise ValueError(
+                f"collect.device={self.device!r} needs collect.backend=process: Ray's remote "
+                "collectors are given no GPU"
+            )
         if self.workers < 0:
             raise ValueError(f"collect.workers must be >= 0, got {self.workers}")
         if self.backend not in BACKENDS:
@@ -712,7 +730,9 @@ class EpisodeCollector:
             )
             self._collector = RayCollector(
                 env_fns,
-                policy_factory=functools.partial(make_policy, self.planner_cfg, weights),
+                policy_factory=functools.partial(
+                    make_policy, self.planner_cfg, weights, cfg.device
+                ),
                 collector_class=Collector,
                 collector_kwargs={"auto_register_policy_transforms": False},
                 frames_per_batch=cfg.frames_per_batch * n * k,
@@ -732,7 +752,7 @@ class EpisodeCollector:
                 functools.partial(make_worker_env, jobs, worker=w, envs=k, **kwargs)
                 for w in range(n)
             ]
-            factory = functools.partial(make_policy, self.planner_cfg, weights)
+            factory = functools.partial(make_policy, self.planner_cfg, weights, cfg.device)
             per_worker = cfg.frames_per_batch * k  # a multiple of the worker's env batch
             if cfg.workers == 0:
                 self._collector = Collector(

@@ -850,6 +850,9 @@ class ContinualTrainer:
                 ray_address=c.ray_address,
                 progress=self.cfg.progress,
                 max_episode_s=c.max_episode_s,
+                # the learner's plans on `device` (a GPU with device=cuda) in worker processes;
+                # Ray's remote collectors are given no GPU and plan on their CPUs
+                device=self.cfg.device if c.backend == "process" else "cpu",
             )
             self._episode_collector = EpisodeCollector(
                 ccfg, planner_cfg=self.planner_cfg, env_kwargs=self.env_kwargs

@@ -16,7 +16,7 @@ from caps_rl.data.collect import (
     expert_drives,
 )
 from caps_rl.data.synthetic import tiny_planner_config
-from caps_rl.models.planner import Planner
+from caps_rl.models.planner import PLANNER_IN_KEYS, Planner
 from caps_rl.sim.scenarios import Scenario, ScenarioSpec, suite
 from caps_rl.sim.scene import SCENE_KEYS, empty_scene
 
@@ -185,6 +185,39 @@ def test_assembler_drops_an_episode_whose_frames_were_lost():
     asm.add(fake_frames(-1, [0, 0], last=0, worker=3))
     asm.add(fake_frames(-1, [0, 0], last=0, worker=3))
     assert asm.idle_batches[3] == 2 and asm.idle_batches[0] == 0
+
+
+def test_collect_device_is_checked():
+    assert CollectConfig(device="cuda:1").device == "cuda:1"  # checked here, used in the workers
+    with pytest.raises(ValueError, match="collect.device='tpu'"):
+        CollectConfig(device="tpu")
+    with pytest.raises(ValueError, match="needs collect.backend=process"):
+        CollectConfig(backend="ray", workers=1, device="cuda")
+
+
+def test_the_policy_plans_on_its_device_from_cpu_frames():
+    """MixedPolicy builds the planner on its device and hands the plan back on the frames' device
+    and dtype (the env reads a CPU float32 action)."""
+    from caps_rl.data.collect import EXPERT_KEY, VERSION_KEY, MixedPolicy
+
+    torch.manual_seed(0)
+    planner = Planner(tiny_planner_config()).eval()
+    policy = MixedPolicy(planner.cfg, {1: planner.state_dict()}, device="cpu")
+    frame = empty_scene()
+    td = TensorDict(
+        {
+            **{k: frame[k] for k in PLANNER_IN_KEYS},
+            "expert_plan": torch.zeros(15, 4),
+            EXPERT_KEY: torch.tensor(False),
+            VERSION_KEY: torch.tensor(1),
+            "meta": {"episode": torch.tensor(0)},
+            "info": {"error": torch.tensor(False)},
+        },
+        batch_size=[],
+    ).unsqueeze(0)
+    out = policy(td)
+    assert policy.device == torch.device("cpu") and out["action"].dtype == torch.float32
+    assert torch.equal(out["action"][0], planner.plan(td.select(*PLANNER_IN_KEYS))[0])
 
 
 @pytest.mark.slow

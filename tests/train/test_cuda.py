@@ -1,4 +1,5 @@
-"""device=cuda: stage I, stage II and relabelling run on the GPU when one is present."""
+"""device=cuda: stage I, stage II, relabelling and the collection's planner run on the GPU when one is
+present."""
 
 from __future__ import annotations
 
@@ -13,7 +14,8 @@ from caps_rl.train.stage2 import Stage2RunConfig, run_stage2
 
 pytestmark = pytest.mark.skipif(
     not torch.cuda.is_available(),
-    reason="no CUDA GPU on this machine: the device=cuda path of stage I, II and relabel is not run",
+    reason="no CUDA GPU on this machine: the device=cuda path of stage I, II, relabel and the "
+    "collection's planner is not run",
 )
 
 
@@ -33,3 +35,22 @@ def test_stage1_stage2_and_relabel_on_cuda(tmp_path):
     stats = run_stage2(planner, None, rb, cfg2)
     assert all(p.device.type == "cuda" for p in planner.parameters())
     assert torch.isfinite(torch.tensor(stats["loss"]))
+
+
+def test_collection_plans_on_cuda_and_keeps_the_frames_on_the_cpu():
+    """collect.device=cuda: the learner's planner runs on the GPU in the collecting process, the
+    frames and samples stay on the CPU; expert-driven episodes do not touch the planner."""
+    from caps_rl.data.collect import CollectConfig, EpisodeCollector, MixedPolicy
+    from caps_rl.sim.scenarios import suite
+
+    planner = Planner(tiny_planner_config()).eval()
+    specs = suite("train_mix", n_episodes=2, seed=0)
+    cfg = CollectConfig(workers=0, device="cuda", progress=False, max_episode_s=1.6)
+    with EpisodeCollector(cfg, planner_cfg=planner.cfg) as col:
+        results = list(col.collect(specs, episode_ids=[0, 1], beta=0.0, planner=planner))
+        policies = [m for m in col._collector.policy.modules() if isinstance(m, MixedPolicy)]
+        assert policies and all(p.device.type == "cuda" for p in policies[0].planner.parameters())
+    for r in results:
+        assert r.samples is not None, r.error
+        assert r.samples["ego_past"].device.type == "cpu"
+        assert not bool(r.samples["expert_driven"].any())
