@@ -29,6 +29,14 @@ from caps_rl.sim.perception import PERCEPTIONS, NoiseParams
 SCHEMA_NAME = "continual_train_schema"
 
 BACKENDS = ("process", "ray")
+DEVICES = "cpu, cuda[:n], mps"  # the device names a config accepts
+
+
+def is_device(name) -> bool:
+    """A device name of DEVICES (the index of cuda:n is checked where the device is used)."""
+    return isinstance(name, str) and (name == "cpu" or name.startswith(("cuda", "mps")))
+
+
 BETA_SCHEDULES = ("constant", "linear", "exponential")
 SAMPLERS = (
     "caps",
@@ -383,8 +391,8 @@ def validate(cfg: TrainConfig) -> None:
     if os.path.exists(cfg.run_dir) and not os.path.isdir(cfg.run_dir):
         raise ConfigError("run_dir", f"{cfg.run_dir!r} exists and is not a directory")
     _number("seed", cfg.seed, 0, integer=True)
-    if not (cfg.device == "cpu" or cfg.device.startswith(("cuda", "mps"))):
-        raise ConfigError("device", f"unknown device {cfg.device!r}; valid: cpu, cuda[:n], mps")
+    if not is_device(cfg.device):
+        raise ConfigError("device", f"unknown device {cfg.device!r}; valid: {DEVICES}")
     _number("keep_checkpoints", cfg.keep_checkpoints, 1, integer=True)
     _choice("perception", cfg.perception, PERCEPTIONS)
     if not isinstance(cfg.noise, NoiseParams):

@@ -48,7 +48,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from caps_rl.bench.timing import Stopwatch
+from caps_rl.bench.timing import Stopwatch, rotation
 from caps_rl.cli import parse_key_values
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -103,10 +103,10 @@ def raw_rate(
     """
     from caps_rl.models.planner import PLANNER_IN_KEYS
     from caps_rl.sim.control import Tracker, plan_to_world
-    from caps_rl.sim.env import OFFROAD_GRACE_S
+    from caps_rl.sim.env import OFFROAD_GRACE_S, offroad_timer
     from caps_rl.sim.expert import Expert
     from caps_rl.sim.perception import make_recorder
-    from caps_rl.sim.scenarios import DT, Scenario
+    from caps_rl.sim.scenarios import Scenario
     from caps_rl.sim.scene import CONTROL_STEPS_PER_REPLAN, FUTURE_STEPS, REPLAN_DT, build_scene
 
     if driver not in DRIVERS:
@@ -154,10 +154,8 @@ def raw_rate(
                     status = sc.status()
                     if driver == "fixed":
                         continue
-                    offroad_s = offroad_s + DT if status["offroad"] else 0.0
-                    if status["done"] or (
-                        status["offroad"] and offroad_s >= OFFROAD_GRACE_S - 1e-9
-                    ):
+                    offroad_s, offroad_out = offroad_timer(offroad_s, status, OFFROAD_GRACE_S)
+                    if status["done"] or offroad_out:
                         break
                 n += 1
     return n, sw.wall - untimed
@@ -206,7 +204,7 @@ def timed_runs(units: dict, repeats: int) -> dict[str, list[tuple[int, float]]]:
     names = list(units)
     out: dict[str, list[tuple[int, float]]] = {}
     for rep in range(repeats):
-        for name in names[rep % len(names) :] + names[: rep % len(names)]:
+        for name in rotation(names, rep):
             for case, result in units[name]().items():
                 out.setdefault(case, []).append(result)
     return out

@@ -46,6 +46,12 @@ def time_block(fn: Callable[[], Any], inner: int) -> tuple[float, float]:
     return sw.wall / inner, sw.cpu / inner
 
 
+def rotation(names: list, rep: int) -> list:
+    """The order of repeat ``rep``: ``names`` shifted by ``rep`` places."""
+    shift = rep % len(names)
+    return names[shift:] + names[:shift]
+
+
 def interleaved(
     cases: dict[str, Callable[[], Any]], repeats: int, inner: int = 1, warmup: int = 1
 ) -> dict[str, list[tuple[float, float]]]:
@@ -60,8 +66,7 @@ def interleaved(
             cases[name]()
     out: dict[str, list[tuple[float, float]]] = {name: [] for name in names}
     for rep in range(repeats):
-        order = names[rep % len(names) :] + names[: rep % len(names)]
-        for name in order:
+        for name in rotation(names, rep):
             out[name].append(time_block(cases[name], inner))
     return out
 

@@ -62,6 +62,7 @@ from torchrl.collectors import MultiAsyncCollector
 from torchrl.data import Categorical, Unbounded
 from torchrl.envs import SerialEnv
 
+from caps_rl.config import BACKENDS, DEVICES, is_device  # one list of each, the config's
 from caps_rl.models.planner import PLANNER_IN_KEYS, Planner
 from caps_rl.sim.env import DrivingEnv
 from caps_rl.sim.scene import HINDSIGHT_KEY, SCENE_KEYS, fill_hindsight
@@ -73,7 +74,6 @@ EXPERT_KEY = "expert_driven"  # per-sample flag: the expert drove this episode (
 VERSION_KEY = "policy_version"  # per-frame: version of the planner weights driving (0 = none)
 WORKER_KEY = "collect_worker"  # per-frame: index of the worker (env) that produced it
 SAMPLE_KEYS = (*SCENE_KEYS, EXPERT_KEY)
-BACKENDS = ("process", "ray")
 FRAMES_PER_BATCH = 16  # [frames per worker] polling granularity of the collector
 RAY_ENDLESS_BATCHES = 2**40  # RayCollector has no endless mode: a number of batches never reached
 
@@ -561,10 +561,8 @@ class CollectConfig:
     device: str = "cpu"
 
     def __post_init__(self) -> None:
-        if not isinstance(self.device, str) or not (
-            self.device == "cpu" or self.device.startswith(("cuda", "mps"))
-        ):
-            raise ValueError(f"collect.device={self.device!r}; valid: cpu, cuda[:n], mps")
+        if not is_device(self.device):
+            raise ValueError(f"collect.device={self.device!r}; valid: {DEVICES}")
         if self.backend == "ray" and self.device != "cpu":
             raise ValueError(
                 f"collect.device={self.device!r} needs collect.backend=process: Ray's remote "

@@ -112,6 +112,13 @@ def _default_expert():
 SpecSampler = Callable[[np.random.Generator], Any]
 
 
+def offroad_timer(offroad_s: float, status: Mapping, grace_s: float) -> tuple[float, bool]:
+    """The ego's off-road time [s] after one control step, and whether it ends the episode (off
+    the road for ``grace_s``); ``status``: ``Scenario.status()`` of that step."""
+    offroad_s = offroad_s + DT if status["offroad"] else 0.0
+    return offroad_s, bool(status["offroad"]) and offroad_s >= grace_s - 1e-9
+
+
 class DrivingEnv(EnvBase):
     """Scenario episodes as a TorchRL env (see module docstring).
 
@@ -285,8 +292,9 @@ class DrivingEnv(EnvBase):
             )
             sc.step(accel, steer)
             status = sc.status()
-            self._offroad_s = self._offroad_s + DT if status["offroad"] else 0.0
-            offroad_out = status["offroad"] and self._offroad_s >= self.offroad_grace_s - 1e-9
+            self._offroad_s, offroad_out = offroad_timer(
+                self._offroad_s, status, self.offroad_grace_s
+            )
             if status["done"] or offroad_out:
                 break
         self._step_idx += 1
