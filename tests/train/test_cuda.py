@@ -38,8 +38,8 @@ def test_stage1_stage2_and_relabel_on_cuda(tmp_path):
 
 
 def test_collection_plans_on_cuda_and_keeps_the_frames_on_the_cpu():
-    """collect.device=cuda: the learner's planner runs on the GPU in the collecting process, the
-    frames and samples stay on the CPU; expert-driven episodes do not touch the planner."""
+    """collect.device=cuda: the learner's planner runs on the GPU in the collecting process and
+    drives both episodes; the frames and samples stay on the CPU."""
     from caps_rl.data.collect import CollectConfig, EpisodeCollector, MixedPolicy
     from caps_rl.sim.scenarios import suite
 
