@@ -1,4 +1,5 @@
-# scripts/collect.py: expert-driven episodes of a suite into a TorchRL buffer directory.
+# scripts/collect.py: expert-driven episodes of a suite into a sharded dataset directory
+# (caps_rl/data/dataset.py); any prefix of it loads as one TorchRL buffer.
 # Schema (types, unknown keys = error): caps_rl/train/offline.py::CollectRunConfig.
 #   python scripts/collect.py suite=train_mix episodes=300 workers=2 output=data/train_mix
 defaults:
@@ -16,8 +17,8 @@ limit: null
 workers: 2                # 0 = in this process
 backend: process          # process | ray (local Ray instance unless ray_address)
 ray_address: null
-capacity: null            # null: episodes x the longest episode (101 samples)
-save_every: 25            # [episodes] between atomic saves
+capacity: null            # most samples the dataset may hold; null: no cap
+save_every: 25            # [episodes] per shard, written once when complete (what a crash can lose)
 max_episode_s: null       # cap on the scenarios' time limits [s] (smoke runs); null = theirs
 overwrite: false
 perception: privileged    # privileged | noisy: the agents of the stored scenes (the expert drives on

@@ -8,7 +8,8 @@ defaults:
   - override hydra/job_logging: none
   - override hydra/hydra_logging: none
 
-data: ???                 # buffer directory from scripts/collect.py (read only)
+data: ???                 # dataset directory from scripts/collect.py (read only)
+episodes: null            # train on its first n episodes (a prefix: the data-scale ladder); null = all
 output: ???               # run directory: checkpoint.pt, stats.json, config.yaml
 steps: 200                # stage II steps
 seed: 0

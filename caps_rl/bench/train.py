@@ -111,15 +111,22 @@ def model_spec(name: str) -> dict:
 
 
 def ensure_data(path: str, episodes: int) -> Path:
-    """The scene buffer at `path`, collected (expert-driven train_mix episodes) if absent."""
-    from caps_rl.data.buffer import is_buffer_dir
+    """The scene buffer at `path` (one buffer directory, which the base commit's `load_buffer` also
+    reads), made from a dataset of expert-driven train_mix episodes collected next to it if absent."""
+    from caps_rl.data.buffer import is_buffer_dir, save_buffer
+    from caps_rl.data.dataset import load_dataset
 
     out = Path(path)
     if not is_buffer_dir(out):
         from caps_rl.train.offline import collect_dataset
 
-        print(f"bench_train: collecting {episodes} episodes into {out}", file=sys.stderr)
-        collect_dataset({"output": str(out), "episodes": episodes, "workers": 1, "progress": False})
+        source = out.with_name(out.name + ".dataset")
+        print(f"bench_train: collecting {episodes} episodes into {source}", file=sys.stderr)
+        collect_dataset(
+            {"output": str(source), "episodes": episodes, "workers": 1, "progress": False}
+        )
+        rb, _ = load_dataset(source)
+        save_buffer(rb, out, {"source": source.name})
     return out
 
 

@@ -15,7 +15,6 @@ ValueError naming the key).
 
 from __future__ import annotations
 
-import contextlib
 import json
 import math
 import os
@@ -63,8 +62,10 @@ class CollectRunConfig:
     workers: int = 2  # collector worker processes (0: in this process)
     backend: str = "process"  # process | ray
     ray_address: str | None = None
-    capacity: int | None = None  # buffer slots (default: episodes x the longest episode)
-    save_every: int = 25  # [episodes] between atomic saves (what a crash can lose)
+    capacity: int | None = None  # most samples the dataset may hold (None: no cap)
+    # [episodes] per shard: a shard is written once, atomically, when its last episode is in (what
+    # a crash can lose); any prefix of the dataset loads (train_offline's `episodes`)
+    save_every: int = 25
     max_episode_s: float | None = None  # cap on the scenarios' time limits [s] (smoke runs)
     overwrite: bool = False  # replace a non-empty output that is not this collection
     progress: bool = True
@@ -96,7 +97,8 @@ class Stage1Settings(Stage2Settings):
 class TrainOfflineConfig:
     """`scripts/train_offline.py`: stage I + cluster ids + stage II on a collected buffer."""
 
-    data: str = MISSING  # buffer directory written by scripts/collect.py (never modified)
+    data: str = MISSING  # dataset directory written by scripts/collect.py (never modified)
+    episodes: int | None = None  # train on the dataset's first n episodes (None: all of it)
     output: str = MISSING  # run directory: checkpoint.pt, stats.json, config.yaml
     steps: int = 200  # stage II steps (shorthand for stage2.steps)
     sampler: SamplerConfig = field(default_factory=SamplerConfig)
@@ -221,17 +223,10 @@ def _collection_key(cfg: CollectRunConfig, specs: list) -> dict:
 
 
 def collect_dataset(cfg: Any) -> dict:
-    """Run `scripts/collect.py`; returns the collection summary (also printed by the script)."""
-    from caps_rl.data.buffer import (
-        add_samples,
-        is_buffer_dir,
-        load_buffer,
-        make_buffer,
-        read_manifest,
-        save_buffer,
-        scratch_for,
-    )
-    from caps_rl.data.collect import CollectConfig, CollectStats, EpisodeCollector
+    """Run `scripts/collect.py`: build (or continue) the sharded dataset `output`
+    (caps_rl.data.dataset); returns the collection summary (also printed by the script)."""
+    from caps_rl.data.collect import CollectConfig
+    from caps_rl.data.dataset import build_dataset
 
     cfg = cfg if isinstance(cfg, CollectRunConfig) else CollectRunConfig(**_plain(cfg))
     if not isinstance(cfg.noise, NoiseParams):
@@ -244,122 +239,36 @@ def collect_dataset(cfg: Any) -> dict:
     specs = select_collect_specs(cfg)
     if not specs:
         raise ConfigError("families", "the suite / families / limit selection holds no scenario")
-    key = _collection_key(cfg, specs)
     out = _check_output_path("output", cfg.output)
     _clean_stale(out)
-    done: list[int] = []
-    dropped: dict[str, str] = {}
-    refused = 0
-    resumed = False
-    if _non_empty(out) or is_buffer_dir(
-        out
-    ):  # (a save killed between its renames leaves `.out.old`)
-        meta = read_manifest(out).get("meta", {}) if is_buffer_dir(out) else {}
-        same = meta.get("kind") == COLLECTION_KIND and meta.get("key") == key
-        if same and not cfg.overwrite:
-            resumed = True
-            done = [int(e) for e in meta.get("done", [])]
-            # episodes whose env raised stay dropped (deterministic); lost frames are retried
-            dropped = {
-                e: why for e, why in meta.get("dropped", {}).items() if why.startswith(ENV_RAISED)
-            }
-            refused = int(meta.get("refused", 0))
-        elif not cfg.overwrite:
-            what = (
-                "a collection with another config"
-                if meta.get("kind") == COLLECTION_KIND
-                else "not a collection"
-            )
-            raise ConfigError(
-                "output",
-                f"{str(out)!r} exists and is not empty ({what}); pass overwrite=true to replace it or "
-                "choose another output",
-            )
-        else:
-            shutil.rmtree(out, ignore_errors=True)
-    finished = set(done) | {int(e) for e in dropped}
-    todo = [(i, s) for i, s in enumerate(specs) if i not in finished]
-    capacity = cfg.capacity or len(specs) * SAMPLES_PER_EPISODE_MAX
-    scratch = scratch_for(out)
+    ccfg = CollectConfig(
+        workers=cfg.workers,
+        backend=cfg.backend,
+        ray_address=cfg.ray_address,
+        beta=1.0,
+        seed=cfg.seed,
+        progress=cfg.progress,
+        max_episode_s=cfg.max_episode_s,
+    )
+    config = asdict(cfg)
+    config.pop("progress")
     try:
-        if resumed:
-            rb, _ = load_buffer(out, scratch_dir=scratch)
-            capacity = rb.storage.max_size
-        else:
-            rb = make_buffer(capacity, scratch_dir=scratch)
-
-        def save() -> None:
-            meta = {
-                "kind": COLLECTION_KIND,
-                "key": key,
-                "done": sorted(done),
-                "dropped": dropped,
-                "refused": refused,
-                "samples": len(rb),
-                "config": asdict(cfg),
-            }
-            save_buffer(rb, out, meta)
-
-        stats = CollectStats()
-        t0 = time.perf_counter()
-        if todo:
-            ccfg = CollectConfig(
-                workers=cfg.workers,
-                backend=cfg.backend,
-                ray_address=cfg.ray_address,
-                beta=1.0,
-                seed=cfg.seed,
-                progress=cfg.progress,
-                max_episode_s=cfg.max_episode_s,
-            )
-            since_save = 0
-            env_kwargs = perception_kwargs(cfg.perception, cfg.noise)
-            with (
-                EpisodeCollector(ccfg, env_kwargs=env_kwargs) as collector,
-                _save_on_interrupt(save),
-            ):
-                for result in collector.collect(
-                    [s for _, s in todo], episode_ids=[i for i, _ in todo], stats=stats
-                ):
-                    if result.samples is None:
-                        dropped[str(result.episode)] = result.error or "dropped"
-                    else:
-                        if len(rb) + result.steps > capacity:
-                            save()
-                            raise ConfigError(
-                                "capacity",
-                                f"{capacity} slots are full after {len(done)} episodes; raise capacity",
-                            )
-                        refused += add_samples(rb, result.samples).refused
-                        done.append(result.episode)
-                    since_save += 1
-                    if since_save >= cfg.save_every:
-                        save()
-                        since_save = 0
-        save()
-        wall = time.perf_counter() - t0
-    finally:
-        shutil.rmtree(scratch, ignore_errors=True)
-    summary = {
-        "output": str(out),
-        "resumed": resumed,
-        "episodes_total": len(specs),
-        "episodes_done": len(done),
-        "episodes_dropped": len(dropped),
-        "samples": read_manifest(out)["len"],
-        "refused": refused,
-        "this_run": {**stats.as_dict(), "wall_s": wall},
-    }
-    return summary
-
-
-@contextlib.contextmanager
-def _save_on_interrupt(save):
-    """Ctrl-C during collection: save what is complete, then stop."""
-    try:
-        yield
-    except KeyboardInterrupt:
-        save()
+        return build_dataset(
+            out,
+            specs,
+            _collection_key(cfg, specs),
+            collect_cfg=ccfg,
+            shard_episodes=cfg.save_every,
+            env_kwargs=perception_kwargs(cfg.perception, cfg.noise),
+            config=config,
+            overwrite=cfg.overwrite,
+            max_samples=cfg.capacity,
+            log=(lambda msg: print(msg, flush=True)) if cfg.progress else (lambda msg: None),
+        )
+    except ValueError as exc:
+        what, _, rest = str(exc).partition(": ")
+        if what in ("output", "capacity"):
+            raise ConfigError(what, rest) from None
         raise
 
 
@@ -369,11 +278,21 @@ def _save_on_interrupt(save):
 def validate_train_offline(cfg: TrainOfflineConfig) -> None:
     from caps_rl.clustering.registry import NAMES
     from caps_rl.data.buffer import is_buffer_dir
+    from caps_rl.data.dataset import dataset_info, is_dataset_dir
 
-    if not cfg.data or not is_buffer_dir(cfg.data):
+    if not cfg.data or not (is_dataset_dir(cfg.data) or is_buffer_dir(cfg.data)):
         raise ConfigError(
-            "data", f"{cfg.data!r} is not a buffer directory written by scripts/collect.py"
+            "data", f"{cfg.data!r} is not a dataset directory written by scripts/collect.py"
         )
+    if cfg.episodes is not None:
+        if not is_dataset_dir(cfg.data):
+            raise ConfigError(
+                "episodes", f"{cfg.data!r} is a single buffer directory: it loads only whole"
+            )
+        try:
+            dataset_info(cfg.data, cfg.episodes)
+        except ValueError as exc:
+            raise ConfigError("episodes", str(exc).partition(": ")[2]) from None
     if cfg.sampler.name not in NAMES:
         raise ConfigError(
             "sampler.name", f"unknown sampler {cfg.sampler.name!r}; valid: {', '.join(NAMES)}"
@@ -447,7 +366,8 @@ def train_offline(cfg: Any) -> dict:
     import torch
 
     from caps_rl.clustering import make_sampler
-    from caps_rl.data.buffer import load_buffer, scratch_for, stored_column
+    from caps_rl.data.buffer import scratch_for, stored_column
+    from caps_rl.data.dataset import load_dataset
     from caps_rl.models.planner import Planner, Stage1Model
     from caps_rl.train.common import make_optimizer
     from caps_rl.train.stage1 import Stage1RunConfig, run_stage1
@@ -466,13 +386,19 @@ def train_offline(cfg: Any) -> dict:
     scratch = scratch_for(out)
     try:
         from caps_rl.data.buffer import read_manifest
+        from caps_rl.data.dataset import dataset_info, is_dataset_dir
 
-        manifest = read_manifest(cfg.data)
-        if manifest["len"] == 0:
+        if is_dataset_dir(cfg.data):
+            held = dataset_info(cfg.data, cfg.episodes)["samples"]
+            capacity = max(held, 1)
+        else:  # a single buffer directory (an older collect.py): its own capacity
+            held = read_manifest(cfg.data)["len"]
+            capacity = read_manifest(cfg.data)["capacity"]
+        if held == 0:
             raise ConfigError("data", f"{cfg.data!r} holds no samples")
         strategy = make_sampler(
             sc.name,
-            manifest["capacity"],
+            capacity,
             num_clusters=sc.num_clusters,
             alpha=sc.alpha,
             beta=sc.beta,
@@ -485,8 +411,9 @@ def train_offline(cfg: Any) -> dict:
             seed=cfg.seed,
         )
         stage1_cfg, planner_cfg = _model_configs(cfg, strategy.stage1_variant)
-        rb, data_meta = load_buffer(
+        rb, data_info = load_dataset(
             cfg.data,
+            episodes=cfg.episodes,
             sampler=strategy.sampler,
             batch_size=cfg.stage2.batch_size,
             scratch_dir=scratch,
@@ -533,6 +460,7 @@ def train_offline(cfg: Any) -> dict:
                 "stage2_steps": cfg.steps,
                 "samples": len(rb),
                 "data": str(Path(cfg.data).absolute()),
+                "data_episodes": data_info.get("episodes"),
             },
             "sampler": {
                 "name": sc.name,

@@ -131,5 +131,5 @@ def test_bad_paths_are_clear_errors(tmp_path):
     with pytest.raises(ValueError, match=r"not a collection\); pass overwrite=true"):
         collect_dataset(CollectRunConfig(output=str(foreign), episodes=1, workers=0))
     assert (foreign / "notes.md").read_text() == "mine"
-    with pytest.raises(ValueError, match="data: .* is not a buffer directory"):
+    with pytest.raises(ValueError, match="data: .* is not a dataset directory"):
         train_offline(TrainOfflineConfig(data=str(tmp_path / "none"), output=str(tmp_path / "run")))
