@@ -1,0 +1,445 @@
+"""A fixed dataset: expert-labelled episodes of one suite, built once in immutable shards, read back
+as one TorchRL buffer (whole, or its first ``episodes`` episodes).
+
+Why shards: a 250k-sample dataset is about 10 GB; saving it whole every few episodes (what a single
+buffer directory would need to be crash-safe) would copy it hundreds of times. A shard holds
+``shard_episodes`` consecutive episodes in episode-id order and is written once, atomically, when
+its last episode is in; a crash costs at most the shard in progress, and a re-run of the same
+command continues with the first shard that is missing. Episode ids order everything (slots,
+shards, prefixes), so the same command gives the same samples bit for bit with any worker count,
+and the first ``n`` episodes of a large dataset are a dataset of their own (the ladder of
+``scripts/collect.py`` builds the largest rung once; the smaller rungs are its prefixes).
+
+Layout of a dataset directory::
+
+    dataset.json          the manifest (DATASET_KIND, FORMAT): what was collected (``key``), by
+                          which simulation (``sim``), and one entry per finished shard: its episodes,
+                          samples, dropped episodes, per-family counts, bytes and build seconds
+    shards/00000/         a saved buffer (caps_rl.data.buffer.save_buffer) of episodes 0..S-1
+    shards/00001/         episodes S..2S-1, ...
+
+``dataset_info(path, episodes)`` gives the manifest figures of a prefix without reading a sample;
+``load_dataset(path, episodes=...)`` copies the prefix into one live buffer (any sampler).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shutil
+import subprocess
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import torch
+from tensordict import TensorDictBase
+from torchrl.data import TensorDictReplayBuffer
+from torchrl.data.replay_buffers.samplers import Sampler
+
+from caps_rl.checkpoint import CheckpointError, load_json, reading
+from caps_rl.data.buffer import (
+    _saved_storage,
+    add_samples,
+    finite_mask,
+    is_buffer_dir,
+    load_buffer,
+    make_buffer,
+    read_manifest,
+    save_buffer,
+)
+
+DATASET_KIND = "caps-rl-dataset"
+FORMAT = 1
+MANIFEST = "dataset.json"
+SHARDS = "shards"
+ENV_RAISED = (
+    "env raised"  # EpisodeResult.error of an episode whose simulator raised (deterministic)
+)
+RETRIES = 3  # collection passes over a shard's episodes that lost frames (not deterministic)
+REPO_ROOT = Path(__file__).resolve().parents[2]
+SIM_DIR = Path(__file__).resolve().parents[1] / "sim"
+
+
+@dataclass
+class Shard:
+    """One finished shard: episodes [start, stop) of the dataset, as the manifest records it."""
+
+    index: int
+    start: int
+    stop: int
+    samples: int
+    refused: int = 0
+    dropped: dict[str, str] = field(default_factory=dict)  # episode id -> why
+    families: dict[str, list[int]] = field(default_factory=dict)  # family -> [episodes, samples]
+    critical: int = 0  # samples whose expert plan is critical
+    bytes: int = 0
+    build_s: float = 0.0
+
+    @property
+    def name(self) -> str:
+        return f"{self.index:05d}"
+
+
+def simulation_id() -> dict:
+    """What made the samples: the repo commit (and whether the tree was dirty), a hash of the
+    simulation's sources (``caps_rl/sim``) and highway-env's version. A resume must match ``sha``."""
+    import highway_env
+
+    digest = hashlib.sha256()
+    for path in sorted(SIM_DIR.glob("*.py")):
+        digest.update(path.name.encode())
+        digest.update(path.read_bytes())
+
+    def git(*args: str) -> str:
+        try:
+            out = subprocess.run(
+                ["git", *args], cwd=REPO_ROOT, capture_output=True, text=True, check=False
+            )
+        except OSError:
+            return ""
+        return out.stdout.strip() if out.returncode == 0 else ""
+
+    return {
+        "commit": git("rev-parse", "HEAD") or None,
+        "dirty": bool(git("status", "--porcelain", "--", "caps_rl/sim")),
+        "sha256": digest.hexdigest()[:16],
+        "highway_env": getattr(highway_env, "__version__", "unknown"),
+    }
+
+
+def is_dataset_dir(path: str | os.PathLike) -> bool:
+    return (Path(path) / MANIFEST).is_file()
+
+
+def read_dataset(path: str | os.PathLike) -> dict:
+    """The manifest of a dataset directory; CheckpointError (a ValueError) naming it if bad."""
+    file = Path(path) / MANIFEST
+    manifest = load_json(file, what="dataset manifest")
+    if (
+        not isinstance(manifest, dict)
+        or manifest.get("kind") != DATASET_KIND
+        or not isinstance(manifest.get("shards"), list)
+        or not isinstance(manifest.get("key"), dict)
+    ):
+        raise CheckpointError(file, "dataset manifest", f"not a {DATASET_KIND} manifest")
+    if manifest.get("format") != FORMAT:
+        raise CheckpointError(
+            file, "dataset manifest", f"format {manifest.get('format')!r}; expected {FORMAT}"
+        )
+    return manifest
+
+
+def _shards(manifest: dict) -> list[Shard]:
+    return [Shard(**s) for s in manifest["shards"]]
+
+
+def _write_manifest(path: Path, manifest: dict) -> None:
+    """Atomically: a temp file, fsynced, renamed over the old manifest."""
+    tmp = path / f".{MANIFEST}.tmp"
+    with open(tmp, "w") as f:
+        json.dump(manifest, f, indent=1, sort_keys=True)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path / MANIFEST)
+
+
+def _dir_bytes(path: Path) -> int:
+    return sum(p.stat().st_size for p in path.rglob("*") if p.is_file())
+
+
+def dataset_info(path: str | os.PathLike, episodes: int | None = None) -> dict:
+    """The manifest figures of the dataset's first ``episodes`` episodes (None: all it holds):
+    episodes and samples (in total and per family), rare episodes per family, critical samples,
+    bytes and build seconds (a partial last shard counts whole for bytes and seconds)."""
+    from caps_rl.sim.scenarios import RARE_FAMILIES
+
+    manifest = read_dataset(path)
+    shards = _shards(manifest)
+    held = shards[-1].stop if shards else 0
+    n = held if episodes is None else int(episodes)
+    if n < 1 or n > held:
+        raise ValueError(
+            f"episodes={n}: the dataset {str(path)!r} holds episodes 0..{held - 1} "
+            f"({manifest['key'].get('episodes')} planned)"
+        )
+    used = [s for s in shards if s.start < n]
+    if used[-1].stop > n:  # a prefix that ends inside a shard: read the shard's episode ids
+        return _info_from_samples(path, manifest, used, n)
+    families: dict[str, list[int]] = {}
+    for s in used:
+        for f, (e, k) in s.families.items():
+            families.setdefault(f, [0, 0])
+            families[f][0] += e
+            families[f][1] += k
+    return _info(manifest, used, n, families, sum(s.critical for s in used), RARE_FAMILIES)
+
+
+def _info(manifest, used, n, families, critical, rare_families) -> dict:
+    samples = sum(k for _, k in families.values())
+    return {
+        "episodes": n - sum(len(s.dropped) for s in used if s.stop <= n),
+        "episodes_planned": n,
+        "samples": samples,
+        "critical_samples": critical,
+        "families": {f: {"episodes": e, "samples": k} for f, (e, k) in sorted(families.items())},
+        "rare_episodes": {f: families.get(f, [0, 0])[0] for f in rare_families},
+        "bytes": sum(s.bytes for s in used),
+        "build_s": sum(s.build_s for s in used),
+        "shards": len(used),
+        "key": manifest["key"],
+        "sim": manifest["sim"],
+    }
+
+
+def _info_from_samples(path, manifest, used, n) -> dict:
+    from caps_rl.sim.scenarios import FAMILIES, RARE_FAMILIES
+
+    families: dict[str, list[int]] = {}
+    critical = 0
+    for s in used:
+        td = _shard_samples(
+            path, s, n, keys=[("meta", "episode"), ("meta", "family"), ("meta", "critical")]
+        )
+        ep, fam = td["meta", "episode"].long(), td["meta", "family"].long()
+        critical += int(td["meta", "critical"].sum())
+        for i, f in enumerate(FAMILIES):
+            rows = fam == i
+            if bool(rows.any()):
+                families.setdefault(f, [0, 0])
+                families[f][0] += int(torch.unique(ep[rows]).numel())
+                families[f][1] += int(rows.sum())
+    return _info(manifest, used, n, families, critical, RARE_FAMILIES)
+
+
+def _shard_samples(path, shard: Shard, stop: int, keys=None) -> TensorDictBase:
+    """The shard's samples of episodes < ``stop`` (a read-only memory map; ``keys`` selects)."""
+    folder = Path(path) / SHARDS / shard.name
+    n = read_manifest(folder)["len"]
+    with reading(folder, "dataset shard"):
+        td = _saved_storage(folder, n)[:n]
+        if keys is not None:
+            td = td.select(*keys)
+        if shard.stop > stop:
+            td = td[td["meta", "episode"] < stop]
+    return td
+
+
+def load_dataset(
+    path: str | os.PathLike,
+    *,
+    episodes: int | None = None,
+    sampler: Sampler | None = None,
+    batch_size: int = 256,
+    scratch_dir: str | os.PathLike | None = None,
+) -> tuple[TensorDictReplayBuffer, dict]:
+    """A live buffer holding the dataset's first ``episodes`` episodes (None: all), in slot order =
+    episode-id order, and their ``dataset_info``. A buffer directory of an older ``collect.py``
+    loads as it was saved (``episodes`` must then be None). The dataset is never written."""
+    if not is_dataset_dir(path):
+        if is_buffer_dir(path):
+            if episodes is not None:
+                raise ValueError(
+                    f"episodes={episodes}: {str(path)!r} is a single buffer directory, not a "
+                    "sharded dataset; it loads only whole"
+                )
+            rb, meta = load_buffer(
+                path, sampler=sampler, batch_size=batch_size, scratch_dir=scratch_dir
+            )
+            return rb, {"samples": len(rb), "key": meta.get("key", {}), "legacy_buffer": True}
+        raise ValueError(f"{str(path)!r} is not a dataset directory (no {MANIFEST})")
+    info = dataset_info(path, episodes)
+    manifest = read_dataset(path)
+    n = info["episodes_planned"]
+    rb = make_buffer(
+        max(info["samples"], 1), sampler=sampler, batch_size=batch_size, scratch_dir=scratch_dir
+    )
+    for shard in _shards(manifest):
+        if shard.start >= n:
+            break
+        td = _shard_samples(path, shard, n)
+        for start in range(0, td.batch_size[0], 4096):
+            rb.extend(td[start : start + 4096])
+    if len(rb) != info["samples"]:
+        raise CheckpointError(
+            Path(path), "dataset", f"holds {len(rb)} samples, its manifest {info['samples']}"
+        )
+    return rb, info
+
+
+# --- building ------------------------------------------------------------------------------------
+
+
+def build_dataset(
+    out: str | os.PathLike,
+    specs: Sequence[Any],
+    key: dict,
+    *,
+    collect_cfg: Any,
+    shard_episodes: int,
+    env_kwargs: dict | None = None,
+    config: dict | None = None,
+    overwrite: bool = False,
+    max_samples: int | None = None,
+    log: Callable[[str], None] = print,
+) -> dict:
+    """Collect ``specs`` (episode id = position) into the dataset directory ``out``, shard by
+    shard; continue a partial build with the same ``key`` and simulation. Returns the summary.
+
+    collect_cfg: a ``CollectConfig`` (beta 1: the expert drives every episode).
+    max_samples: stop with an error once the dataset would exceed this many samples.
+    Raises ValueError (naming ``output``) for a directory that holds something else.
+    """
+    from caps_rl.data.collect import EpisodeCollector
+
+    out = Path(out).absolute()
+    sim = simulation_id()
+    shards: list[Shard] = []
+    resumed = False
+    if out.exists() and any(out.iterdir()) and not overwrite:
+        if not is_dataset_dir(out):
+            raise ValueError(
+                f"output: {str(out)!r} exists and is not empty (not a collection); pass "
+                "overwrite=true to replace it or choose another output"
+            )
+        manifest = read_dataset(out)
+        if manifest["key"] != key:
+            raise ValueError(
+                f"output: {str(out)!r} exists and is not empty (a collection with another "
+                "config); pass overwrite=true to replace it or choose another output"
+            )
+        if manifest["sim"]["sha256"] != sim["sha256"]:
+            raise ValueError(
+                f"output: {str(out)!r} was built by another simulation (caps_rl/sim "
+                f"{manifest['sim']['sha256']} at commit {manifest['sim']['commit']}, this checkout "
+                f"{sim['sha256']}): continue it from a worktree at that commit, or overwrite=true"
+            )
+        shards = _shards(manifest)
+        resumed = True
+    elif out.exists() and overwrite:
+        shutil.rmtree(out)
+    (out / SHARDS).mkdir(parents=True, exist_ok=True)
+    manifest = {
+        "kind": DATASET_KIND,
+        "format": FORMAT,
+        "key": key,
+        "sim": sim if not resumed else read_dataset(out)["sim"],
+        "shard_episodes": shard_episodes,
+        "config": config or {},
+        "shards": [vars(s) for s in shards],
+    }
+    _write_manifest(out, manifest)
+    for stale in (out / SHARDS).iterdir():  # a shard whose save was cut off: not in the manifest
+        if stale.name not in {s.name for s in shards}:
+            shutil.rmtree(stale, ignore_errors=True)
+    total = sum(s.samples for s in shards)
+    starts = range(len(shards) * shard_episodes, len(specs), shard_episodes)
+    t_run = time.perf_counter()
+    new_samples = new_episodes = 0
+    if len(starts):
+        with EpisodeCollector(collect_cfg, env_kwargs=env_kwargs) as collector:
+            for start in starts:
+                stop = min(start + shard_episodes, len(specs))
+                shard = _collect_shard(collector, specs, len(shards), start, stop, out)
+                if max_samples is not None and total + shard.samples > max_samples:
+                    shutil.rmtree(out / SHARDS / shard.name, ignore_errors=True)
+                    raise ValueError(
+                        f"capacity: {max_samples} samples would be exceeded by episodes "
+                        f"{start}..{stop - 1}; raise capacity (the {len(shards)} finished shards "
+                        "are kept)"
+                    )
+                shards.append(shard)
+                total += shard.samples
+                new_samples += shard.samples
+                new_episodes += stop - start - len(shard.dropped)
+                manifest["shards"] = [vars(s) for s in shards]
+                _write_manifest(out, manifest)
+                log(
+                    f"dataset {out.name}: shard {shard.index} (episodes {start}..{stop - 1}) "
+                    f"{shard.samples} samples in {shard.build_s:.0f} s; {total} in all"
+                )
+    wall = time.perf_counter() - t_run
+    info = dataset_info(out) if shards else {"samples": 0, "episodes": 0}
+    return {
+        "output": str(out),
+        "resumed": resumed,
+        "episodes_total": len(specs),
+        "episodes_done": info["episodes"],
+        "episodes_dropped": sum(len(s.dropped) for s in shards),
+        "samples": info["samples"],
+        "refused": sum(s.refused for s in shards),
+        "rare_episodes": info.get("rare_episodes", {}),
+        "bytes": info.get("bytes", 0),
+        "build_s": info.get("build_s", 0.0),
+        "this_run": {
+            "shards": len(starts),
+            "episodes": new_episodes,
+            "samples": new_samples,
+            "wall_s": wall,
+            "samples_per_s": new_samples / wall if wall > 0 else 0.0,
+        },
+    }
+
+
+def _collect_shard(collector, specs, index: int, start: int, stop: int, out: Path) -> Shard:
+    """Collect episodes [start, stop), retrying those that lost frames; save them as one buffer."""
+    from caps_rl.data.collect import CollectStats
+    from caps_rl.sim.scenarios import FAMILIES
+
+    t0 = time.perf_counter()
+    kept: dict[int, TensorDictBase] = {}
+    dropped: dict[str, str] = {}
+    todo = list(range(start, stop))
+    for attempt in range(RETRIES + 1):
+        lost = []
+        for result in collector.collect(
+            [specs[e] for e in todo], episode_ids=todo, stats=CollectStats()
+        ):
+            if result.samples is not None:
+                kept[result.episode] = result.samples
+            elif (result.error or "").startswith(ENV_RAISED) or attempt == RETRIES:
+                dropped[str(result.episode)] = result.error or "dropped"
+            else:
+                lost.append(result.episode)
+        if not lost:
+            break
+        todo = sorted(lost)
+    order = sorted(kept)
+    samples = torch.cat([kept[e] for e in order]) if order else None
+    refused = 0
+    shard = Shard(index, start, stop, 0, dropped=dropped)
+    if samples is not None:
+        ok = finite_mask(samples)
+        refused = int((~ok).sum())
+        rb = make_buffer(max(int(ok.sum()), 1), batch_size=1)
+        add_samples(rb, samples)
+        save_buffer(rb, out / SHARDS / shard.name, {"kind": DATASET_KIND, "shard": index})
+        good = samples[ok]
+        fam, ep = good["meta", "family"].long(), good["meta", "episode"].long()
+        for i, f in enumerate(FAMILIES):
+            rows = fam == i
+            if bool(rows.any()):
+                shard.families[f] = [int(torch.unique(ep[rows]).numel()), int(rows.sum())]
+        shard.samples = len(rb)
+        shard.critical = int(good["meta", "critical"].sum())
+    else:
+        save_buffer(make_buffer(1, batch_size=1), out / SHARDS / shard.name, {"shard": index})
+    shard.refused = refused
+    shard.bytes = _dir_bytes(out / SHARDS / shard.name)
+    shard.build_s = time.perf_counter() - t0
+    return shard
+
+
+__all__ = [
+    "DATASET_KIND",
+    "Shard",
+    "build_dataset",
+    "dataset_info",
+    "is_dataset_dir",
+    "load_dataset",
+    "read_dataset",
+    "simulation_id",
+]
