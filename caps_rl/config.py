@@ -22,7 +22,7 @@ from typing import Any
 from caps_rl.models.decoder import DecoderConfig
 from caps_rl.models.encoder import EncoderConfig
 from caps_rl.models.fsq import FSQConfig
-from caps_rl.models.planner import QUANTIZERS
+from caps_rl.models.planner import QUANTIZERS, STAGE1_FUTURES
 from caps_rl.models.vq import VQConfig
 from caps_rl.sim.perception import PERCEPTIONS, NoiseParams
 
@@ -169,6 +169,10 @@ class ModelConfig:
     vq: VQConfig = field(default_factory=VQConfig)
     fsq: FSQConfig = field(default_factory=FSQConfig)  # prod(levels) codes
     vq_weight: float = 1.0  # weight of the quantiser's loss (VQ or FSQ) in stage I
+    # what stage I's code encodes (caps_rl.models.planner.Stage1Config): the ego future it sees and
+    # rebuilds (hindsight | expert), and conditional VQ (the decoder also gets a past-only token)
+    stage1_future: str = "hindsight"
+    conditional: bool = False
 
 
 @dataclass
@@ -466,6 +470,7 @@ def validate(cfg: TrainConfig) -> None:
     _number("sampler.per_eps", s.per_eps, 0.0, lo_open=True)
     m = cfg.model
     _choice("model.quantizer", m.quantizer, QUANTIZERS)
+    _choice("model.stage1_future", m.stage1_future, STAGE1_FUTURES)
     if sampler_needs_stage1(s.name):
         check_codes(m, s.num_clusters, f"for sampler={s.name}")
     if sel.enabled and not sampler_has_clusters(s.name):
@@ -542,6 +547,8 @@ def stage1_config(m: ModelConfig, variant: str = "caps", n_codes: int | None = N
         vq_weight=m.vq_weight,
         quantizer=m.quantizer,
         fsq=m.fsq,
+        future=m.stage1_future,
+        conditional=m.conditional,
     )
 
 

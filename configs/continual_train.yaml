@@ -105,10 +105,20 @@ model:
     n_codes: ${sampler.num_clusters}
     init_batches: 4     # k-means init on 4 batches (>= num_clusters samples)
     dead_after: 5       # short rounds: restart unused codes quickly (else the codebook collapses)
+    restart: recent     # a dead code restarts on: recent (random newest encoder outputs) | worst
+                        # (the stored outputs worst covered by the live codes, spread greedily)
+    dead_after_samples: 0  # > 0: dead after this many training samples unassigned (not dead_after
+                        # steps): a round's worth (e.g. 4800 = 150 x 32) lets a small code live
   fsq:
     levels: [4, 4, 4]   # L_i per projected dim; even L is offset by half a step as in the paper
     live_window: 5      # [stage I steps] a code used this recently counts as live (like dead_after)
   vq_weight: 1.0        # weight of the quantiser's loss (VQ: recon + commitment; FSQ: recon)
+  # what stage I's code encodes: the ego future it sees and rebuilds, hindsight (the executed
+  # trajectory, the paper's) | expert (the privileged expert's plan at the state); conditional VQ:
+  # the decoder also gets a stop-gradient past-only token, so the code carries what the past does
+  # not predict
+  stage1_future: hindsight
+  conditional: false
 
 stage1:
   every: 1

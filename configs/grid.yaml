@@ -49,6 +49,14 @@ variants:
   # situations perfectly. Rare families are 7 % of a buffer; these ids raise them to 22 % of the draws
   # at alpha 0.5 and 45 % at alpha 1, where the VQ's leave them at 7 %.
   caps_oracle: [sampler.name=caps_oracle, sampler.alpha=0.5]
+  # stage I designs (buffer_composition.py data=... variants=... scores them offline first)
+  caps_restart: [sampler.name=caps, sampler.alpha=0.5, model.vq.restart=worst, model.vq.dead_after_samples=4800]
+  caps_cvq: [sampler.name=caps, sampler.alpha=0.5, model.conditional=true]
+  caps_expert: [sampler.name=caps, sampler.alpha=0.5, model.stage1_future=expert]
+  caps_cvq_restart: [sampler.name=caps, sampler.alpha=0.5, model.conditional=true, model.vq.restart=worst, model.vq.dead_after_samples=4800]
+  caps_expert_restart: [sampler.name=caps, sampler.alpha=0.5, model.stage1_future=expert, model.vq.restart=worst, model.vq.dead_after_samples=4800]
+  caps_cvq_expert: [sampler.name=caps, sampler.alpha=0.5, model.conditional=true, model.stage1_future=expert]
+  caps_cvq_expert_restart: [sampler.name=caps, sampler.alpha=0.5, model.conditional=true, model.stage1_future=expert, model.vq.restart=worst, model.vq.dead_after_samples=4800]
   caps_oracle_alpha1: [sampler.name=caps_oracle, sampler.alpha=1.0]
   # issue 9's open question: does a larger planner turn the oracle's trade into a gain? The bench budget
   # with every width of the run's model doubled (129k parameters against 36k), uniform against caps_oracle

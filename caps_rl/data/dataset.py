@@ -215,16 +215,17 @@ def _info_from_samples(path, manifest, used, n) -> dict:
     return _info(manifest, used, n, families, critical, RARE_FAMILIES)
 
 
-def _shard_samples(path, shard: Shard, stop: int, keys=None) -> TensorDictBase:
-    """The shard's samples of episodes < ``stop`` (a read-only memory map; ``keys`` selects)."""
+def _shard_samples(path, shard: Shard, stop: int, keys=None, first: int = 0) -> TensorDictBase:
+    """The shard's samples of episodes in [first, stop) (read-only memory map; ``keys`` selects)."""
     folder = Path(path) / SHARDS / shard.name
     n = read_manifest(folder)["len"]
     with reading(folder, "dataset shard"):
         td = _saved_storage(folder, n)[:n]
         if keys is not None:
             td = td.select(*keys)
-        if shard.stop > stop:
-            td = td[td["meta", "episode"] < stop]
+        if shard.stop > stop or shard.start < first:
+            episode = td["meta", "episode"]
+            td = td[(episode < stop) & (episode >= first)]
     return td
 
 
@@ -235,10 +236,13 @@ def load_dataset(
     sampler: Sampler | None = None,
     batch_size: int = 256,
     scratch_dir: str | os.PathLike | None = None,
+    first: int = 0,
 ) -> tuple[TensorDictReplayBuffer, dict]:
     """A live buffer holding the dataset's first ``episodes`` episodes (None: all), in slot order =
-    episode-id order, and their ``dataset_info``. A buffer directory of an older ``collect.py``
-    loads as it was saved (``episodes`` must then be None). The dataset is never written."""
+    episode-id order, and their ``dataset_info``; with ``first`` > 0, the ``episodes`` episodes
+    from id ``first`` on (a disjoint slice: another buffer of the same size) and their counts. A
+    buffer directory of an older ``collect.py`` loads as it was saved (``episodes`` must then be
+    None). The dataset is never written."""
     if not is_dataset_dir(path):
         if is_buffer_dir(path):
             if episodes is not None:
@@ -251,6 +255,10 @@ def load_dataset(
             )
             return rb, {"samples": len(rb), "key": meta.get("key", {}), "legacy_buffer": True}
         raise ValueError(f"{str(path)!r} is not a dataset directory (no {MANIFEST})")
+    if first:
+        if episodes is None:
+            raise ValueError(f"first={first} needs episodes (the slice's length)")
+        return _load_slice(path, first, int(episodes), sampler, batch_size, scratch_dir)
     info = dataset_info(path, episodes)
     manifest = read_dataset(path)
     n = info["episodes_planned"]
@@ -268,6 +276,32 @@ def load_dataset(
             Path(path), "dataset", f"holds {len(rb)} samples, its manifest {info['samples']}"
         )
     return rb, info
+
+
+def _load_slice(path, first: int, episodes: int, sampler, batch_size, scratch_dir):
+    """Episodes [first, first + episodes) as one live buffer, and their counts."""
+    manifest = read_dataset(path)
+    stop = first + episodes
+    held = _shards(manifest)[-1].stop if manifest["shards"] else 0
+    if first < 0 or episodes < 1 or stop > held:
+        raise ValueError(
+            f"episodes {first}..{stop - 1}: the dataset {str(path)!r} holds episodes 0..{held - 1}"
+        )
+    parts = [
+        _shard_samples(path, s, stop, first=first)
+        for s in _shards(manifest)
+        if s.stop > first and s.start < stop
+    ]
+    rb = make_buffer(
+        max(sum(p.batch_size[0] for p in parts), 1),
+        sampler=sampler,
+        batch_size=batch_size,
+        scratch_dir=scratch_dir,
+    )
+    for td in parts:
+        for start in range(0, td.batch_size[0], 4096):
+            rb.extend(td[start : start + 4096])
+    return rb, {"samples": len(rb), "first": first, "episodes_planned": episodes}
 
 
 # --- building ------------------------------------------------------------------------------------

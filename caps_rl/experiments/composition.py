@@ -16,6 +16,7 @@ from typing import Any
 
 import torch
 
+from caps_rl.clustering.diagnostics import cluster_diagnostics
 from caps_rl.data.run_buffer import open_run_buffer
 from caps_rl.data.selective import buffer_composition
 
@@ -58,45 +59,8 @@ def run_composition(
         "cluster_perplexity": comp["cluster_perplexity"],
         "rare_share": comp["rare_share"],
         "critical_share": float(critical.double().mean()) if buf.n else None,
-        **cluster_alignment(ids, family, critical, k),
+        **cluster_diagnostics(ids, family, critical, k),
         "families": {f: float(fam_counts[i]) / max(buf.n, 1) for i, f in enumerate(FAMILIES)},
-    }
-
-
-def cluster_alignment(
-    ids: torch.Tensor, family: torch.Tensor, critical: torch.Tensor, k: int
-) -> dict:
-    """Whether the clusters separate the rare situations, the precondition of CAPS: the largest
-    rare-family share of any cluster, the share of rare samples in rare-majority clusters, and the
-    rare-family and critical-frame share of stage II's draws under CAPS's inverse weighting at
-    alpha 0 (uniform), 0.5 and 1 (a cluster drawn with probability ~ n_c ** (1 - alpha)). If the
-    rare samples are spread thinly over large clusters, re-weighting clusters cannot raise them."""
-    from caps_rl.train.losses import rare_family_ids
-
-    ok = ids >= 0
-    if not bool(ok.any()):
-        return {"max_cluster_rare_share": None, "rare_in_rare_majority": None, "draws": {}}
-    ids, rare, crit = ids[ok], torch.isin(family[ok], rare_family_ids()), critical[ok]
-    n = torch.bincount(ids, minlength=k).double()
-    live = n > 0
-    rare_share = torch.bincount(ids[rare], minlength=k).double()[live] / n[live]
-    crit_share = torch.bincount(ids[crit], minlength=k).double()[live] / n[live]
-    majority = rare_share > 0.5
-    rare_n = rare_share * n[live]
-    draws = {}
-    for alpha in (0.0, 0.5, 1.0):
-        p = n[live] ** (1.0 - alpha)
-        p = p / p.sum()
-        draws[f"alpha_{alpha}"] = {
-            "rare_share": float((p * rare_share).sum()),
-            "critical_share": float((p * crit_share).sum()),
-        }
-    return {
-        "max_cluster_rare_share": float(rare_share.max()),
-        "rare_in_rare_majority": float(rare_n[majority].sum() / rare_n.sum())
-        if rare_n.sum()
-        else None,
-        "draws": draws,
     }
 
 
@@ -129,7 +93,7 @@ def parse_fit(spec: str) -> dict:
 
 def fit_alignment(run_dir: str, spec: str, seed: int = 0, round_idx: int | None = None) -> dict:
     """Fit a fresh stage I (the run's model sizes; ``spec``'s steps, batch, quantiser and code
-    count) on uniform draws from the run's buffer, label it, and report `cluster_alignment`: would
+    count) on uniform draws from the run's buffer, label it, and report `cluster_diagnostics`: would
     a stage I of these settings separate the rare situations of this buffer?"""
     import time
     from dataclasses import replace
@@ -176,8 +140,136 @@ def fit_alignment(run_dir: str, spec: str, seed: int = 0, round_idx: int | None 
         "perplexity": float(stats["perplexity"]),
         "codes_used": int(torch.unique(ids[ids >= 0]).numel()),
         "fit_s": time.perf_counter() - t0,
-        **cluster_alignment(ids, family, critical, k),
+        **cluster_diagnostics(ids, family, critical, k),
     }
+
+
+def design_config(variant: str, preset: str = "bench"):
+    """The `TrainConfig` a grid cell of ``variant`` (a name of configs/grid.yaml's ``variants`` or
+    a sampler) trains with at ``preset``: the stage I design it would fit."""
+    from caps_rl.experiments.grid import compose_train_config, load_grid_config, variant_overrides
+
+    grid = load_grid_config([f"preset={preset}"])
+    return compose_train_config([f"preset={preset}", *variant_overrides(grid, variant)])
+
+
+def fit_design(
+    samples,
+    variant: str,
+    seed: int,
+    steps: int | None = None,
+    batch_size: int | None = None,
+    preset: str = "bench",
+) -> dict:
+    """The clusters grid variant ``variant`` would give ``samples`` (a scene TensorDict [N]): a
+    fresh stage I of its design (seeded by ``seed``) fitted on uniform draws, ``steps`` x
+    ``batch_size`` (default: the preset's whole run, rounds x stage1.steps at stage1.batch_size),
+    then every sample labelled; `caps_oracle*` variants label with the privileged ids, k-means
+    variants are not stage I designs. Returns `cluster_diagnostics` and the fit's figures."""
+    import time
+
+    from caps_rl.clustering.caps import VQClusterer
+    from caps_rl.clustering.oracle import OracleClusterer
+    from caps_rl.clustering.registry import STRATEGIES
+    from caps_rl.config import stage1_config
+    from caps_rl.data.buffer import make_buffer
+    from caps_rl.models.planner import Stage1Model
+    from caps_rl.train.stage1 import run_stage1
+
+    cfg = design_config(variant, preset)
+    name, k = cfg.sampler.name, cfg.sampler.num_clusters
+    labels, stage1_variant = STRATEGIES[name][0], STRATEGIES[name][1]
+    steps = cfg.rounds * cfg.stage1.steps if steps is None else steps
+    batch_size = cfg.stage1.batch_size if batch_size is None else batch_size
+    family = samples.get(("meta", "family")).long()
+    critical = samples.get(("meta", "critical")).long()
+    t0 = time.perf_counter()
+    fit: dict = {"variant": variant, "sampler": name, "seed": seed, "privileged": False}
+    if labels == "oracle":
+        ids = OracleClusterer(k).assign(samples).long()
+        fit["privileged"] = True
+    elif labels == "vq":
+        torch.manual_seed(seed)
+        m = cfg.model
+        model = Stage1Model(stage1_config(m, stage1_variant, n_codes=k))
+        rb = make_buffer(samples.batch_size[0], batch_size=batch_size)
+        rb.extend(samples)
+        stats = run_stage1(
+            model,
+            rb,
+            {
+                "steps": steps,
+                "batch_size": batch_size,
+                "seed": seed,
+                "relabel": False,
+                "progress": False,
+            },
+        )
+        model.eval()
+        ids = VQClusterer(model, batch_size=512).assign(samples).long()
+        fit.update(
+            steps=steps,
+            batch_size=batch_size,
+            loss_last=stats.get("loss_last"),
+            restarts=stats.get("restarts"),
+        )
+    else:
+        raise ValueError(f"variant={variant!r}: sampler {name} has no stage I design to score")
+    fit["fit_s"] = time.perf_counter() - t0
+    return {**fit, **cluster_diagnostics(ids, family, critical, k)}
+
+
+# the figures of results/clusters/summary.json, means over the seeds (buffers) of each design
+SUMMARY_KEYS = {
+    "critical_share_alpha1": lambda d: d["draws"]["alpha_1.0"]["critical_share"],
+    "buffer_critical_share": lambda d: d["buffer_critical_share"],
+    "rare_share_alpha1": lambda d: d["draws"]["alpha_1.0"]["rare_share"],
+    "buffer_rare_share": lambda d: d["buffer_rare_share"],
+    "critical_lift_alpha1": lambda d: d["draws"]["alpha_1.0"]["critical_lift"],
+    "rare_lift_alpha1": lambda d: d["draws"]["alpha_1.0"]["rare_lift"],
+    "rare_in_rare_majority": lambda d: d["rare_in_rare_majority"] or 0.0,
+    "nmi_oracle": lambda d: d["nmi_oracle"],
+    "nmi_family": lambda d: d["nmi_family"],
+    "codes_used": lambda d: d["codes_used"],
+    "buffer_perplexity": lambda d: d["buffer_perplexity"],
+    "gini": lambda d: d["gini"],
+    "largest_share": lambda d: d["largest_share"],
+}
+
+
+def design_summary(rows: list[dict], chosen: str | None = None, source: dict | None = None) -> dict:
+    """``{"designs": {variant: {privileged, seeds, <SUMMARY_KEYS means>}}, "chosen": ...}``."""
+    designs: dict[str, dict] = {}
+    for variant in dict.fromkeys(r["variant"] for r in rows):
+        mine = [r for r in rows if r["variant"] == variant]
+        entry = {"privileged": mine[0]["privileged"], "seeds": [r["seed"] for r in mine]}
+        for key, get in SUMMARY_KEYS.items():
+            values = [get(r) for r in mine]
+            entry[key] = sum(values) / len(values) if None not in values else None
+        entry["codes_used"] = round(entry["codes_used"], 2)
+        designs[variant] = entry
+    out = {"designs": designs, "chosen": chosen}
+    if source:
+        out["source"] = source
+    return out
+
+
+def design_table(summary: dict) -> str:
+    """A markdown table of `design_summary`: what each design would give CAPS to act on."""
+    head = (
+        "| design | privileged | codes used | perplexity | Gini | largest | critical draws at "
+        "alpha 1 (lift) | rare draws at alpha 1 (lift) | rare in rare-majority | NMI oracle |"
+    )
+    lines = [head, "| --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |"]
+    for name, d in summary["designs"].items():
+        lines.append(
+            f"| {name} | {'yes' if d['privileged'] else 'no'} | {d['codes_used']:.1f} "
+            f"| {d['buffer_perplexity']:.1f} | {d['gini']:.2f} | {_pct(d['largest_share'])} "
+            f"| {_pct(d['critical_share_alpha1'])} ({d['critical_lift_alpha1']:.2f}x) "
+            f"| {_pct(d['rare_share_alpha1'])} ({d['rare_lift_alpha1']:.2f}x) "
+            f"| {_pct(d['rare_in_rare_majority'])} | {d['nmi_oracle']:.3f} |"
+        )
+    return "\n".join(lines)
 
 
 def alignment_table(rows: list[dict]) -> str:
@@ -225,8 +317,12 @@ def _pct(x: float | None) -> str:
 
 
 __all__ = [
+    "SUMMARY_KEYS",
     "alignment_table",
-    "cluster_alignment",
+    "design_config",
+    "design_summary",
+    "design_table",
+    "fit_design",
     "composition_table",
     "fit_alignment",
     "parse_fit",

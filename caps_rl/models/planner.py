@@ -37,7 +37,17 @@ PLANNER_IN_KEYS = (
     "route",
     "route_mask",
 )
-STAGE1_EXTRA_KEYS = ("ego_future", "ego_future_mask", "agents_future", "agents_future_mask")
+STAGE1_EXTRA_KEYS = (
+    "ego_future",
+    "ego_future_mask",
+    "agents_future",
+    "agents_future_mask",
+    "expert_plan",  # the ego future of stage I with future="expert"
+)
+# What stage I encodes as the ego's future and reconstructs: the executed hindsight trajectory (the
+# paper's) or the privileged expert's plan at that state (what the expert would do: after round 0
+# about half a continual buffer is learner-driven, while the critical moment is the expert's).
+STAGE1_FUTURES = ("hindsight", "expert")
 
 # Stage I context variants: the CAPS default and the paper's ablations.
 STAGE1_VARIANTS = {
@@ -89,8 +99,19 @@ class Stage1Config:
     vq_weight: float = 1.0  # weight of the quantiser's loss (VQ or FSQ) in stage I's total
     quantizer: str = "vq"  # vq | fsq
     fsq: FSQConfig = field(default_factory=FSQConfig)
+    future: str = "hindsight"  # the ego future encoded and reconstructed: hindsight | expert
+    # conditional VQ: the decoder also gets a past-only context token (stop-gradient; its own
+    # past-only encoder learns it by predicting the future alone), so the code is free to carry
+    # what the past does not predict (the brake, the cut-in, the swerve) instead of speed and lane
+    conditional: bool = False
 
     def __post_init__(self) -> None:
+        if self.future not in STAGE1_FUTURES:
+            raise ValueError(
+                f"Stage1Config.future must be one of {list(STAGE1_FUTURES)}, got {self.future!r}"
+            )
+        if not isinstance(self.conditional, bool):
+            raise ValueError(f"Stage1Config.conditional must be a bool, got {self.conditional!r}")
         _check_type("Stage1Config.encoder", self.encoder, EncoderConfig)
         _check_type("Stage1Config.decoder", self.decoder, DecoderConfig)
         _check_type("Stage1Config.vq", self.vq, VQConfig)
@@ -203,19 +224,55 @@ class Stage1Model(nn.Module):
         self.encoder = VectorNetEncoder(cfg.encoder)
         self.vq = make_quantizer(cfg)
         self.decoder = TNTDecoder(cfg.encoder.d_model, cfg.decoder)
+        if cfg.conditional:
+            d = cfg.encoder.d_model
+            past = replace(cfg.encoder, use_future=False, use_agents=True, use_map=True)
+            self.context_encoder = VectorNetEncoder(past)
+            self.context_decoder = TNTDecoder(d, cfg.decoder)
+            self.fuse = nn.Sequential(nn.Linear(2 * d, d), nn.GELU(), nn.Linear(d, d))
+
+    def _with_future(self, td: TensorDictBase) -> TensorDictBase:
+        """``td`` whose ego future is the one stage I encodes and reconstructs (``cfg.future``)."""
+        if self.cfg.future == "hindsight":
+            return td
+        plan = td.get("expert_plan")
+        out = td.copy()  # shallow: only the two entries below are replaced
+        out.set("ego_future", plan)
+        out.set(
+            "ego_future_mask", torch.ones(plan.shape[:-1], dtype=torch.bool, device=plan.device)
+        )
+        return out
 
     def encode(self, td: TensorDictBase) -> Tensor:
         """``z_e^ego [B, d]``."""
-        return self.encoder.encode_ego(td)
+        return self.encoder.encode_ego(self._with_future(td))
+
+    def _context(self, z_q: Tensor, td: TensorDictBase) -> tuple[Tensor, Tensor | None]:
+        """The decoder's context: the quantised token, or (conditional) the token fused with the
+        stop-gradient past-only token; and the past-only token (None unless conditional)."""
+        if not self.cfg.conditional:
+            return z_q, None
+        past = self.context_encoder.encode_ego(td)
+        return self.fuse(torch.cat([past.detach(), z_q], -1)), past
 
     def forward(self, td: TensorDictBase, weights: Tensor | None = None) -> dict[str, Tensor]:
         """Losses (``loss`` is what to back-propagate) and the batch's ``codes [B]``."""
-        z_e = self.encode(td)
+        td = self._with_future(td)
+        z_e = self.encoder.encode_ego(td)
         vq = self.vq(z_e)
         gt, gt_mask = td.get("ego_future"), td.get("ego_future_mask")
-        parts = self.decoder.loss(vq.z_q, td, gt, gt_mask)
+        ctx, past = self._context(vq.z_q, td)
+        parts = self.decoder.loss(ctx, td, gt, gt_mask)
         planner = _weighted_mean(parts["total"], weights)
+        extra = {}
+        if past is not None:  # the past-only token learns to predict the future on its own
+            context_loss = _weighted_mean(
+                self.context_decoder.loss(past, td, gt, gt_mask)["total"], weights
+            )
+            planner = planner + context_loss
+            extra["context_loss"] = context_loss.detach()
         out = {
+            **extra,
             "loss": planner + self.cfg.vq_weight * vq.loss,
             "planner_loss": planner.detach(),
             "vq_loss": vq.loss.detach(),
@@ -239,8 +296,10 @@ class Stage1Model(nn.Module):
     @torch.no_grad()
     def reconstruct(self, td: TensorDictBase) -> TNTOutput:
         """The decoder's plan from the quantised token (what stage I learns to reproduce)."""
-        z_q = self.vq.code_vectors(self.assign(td))
-        return self.decoder.decode(z_q, td)
+        td = self._with_future(td)
+        z_q = self.vq.code_vectors(self.vq.assign(self.encoder.encode_ego(td)))
+        ctx, _ = self._context(z_q, td)
+        return self.decoder.decode(ctx, td)
 
 
 class Planner(nn.Module):

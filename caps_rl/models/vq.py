@@ -24,6 +24,7 @@ from torch import Tensor, nn
 from caps_rl.models.encoder import _check_positive
 
 GEN_SEED_STRIDE = 1_000_003  # seed of the restart / init draws: cfg.seed * stride + steps
+RESTARTS = ("recent", "worst")  # VQConfig.restart
 
 
 @dataclass
@@ -41,6 +42,13 @@ class VQConfig:
     restart_buffer: int = 4096  # recent encoder outputs kept for the k-means init
     restart_window: int = 256  # restarts draw from the newest outputs only: the encoder drifts
     restart_noise: float = 0.01  # noise std of a restarted code, relative to the data std
+    # where a dead code restarts: "recent" (random newest encoder outputs, the default: into the
+    # dense regions) or "worst" (the stored outputs farthest from every live code, greedily spread:
+    # into what the codebook covers worst, where a rare situation sits)
+    restart: str = "recent"
+    # > 0: a code is dead after this many training *samples* without one assigned to it (instead of
+    # `dead_after` steps), e.g. a round's worth, so a code holding 0.5 % of the data stays alive
+    dead_after_samples: int = 0
     recon_hidden: int = 128
     recon_weight: float = 1.0
     seed: int = 0  # generator for k-means seeding and restarts
@@ -60,6 +68,18 @@ class VQConfig:
                 raise ValueError(f"VQConfig.{name} must be a number >= 0, got {value!r}")
         if not isinstance(self.use_ema, bool):
             raise ValueError(f"VQConfig.use_ema must be a bool, got {self.use_ema!r}")
+        if self.restart not in RESTARTS:
+            raise ValueError(
+                f"VQConfig.restart must be one of {list(RESTARTS)}, got {self.restart!r}"
+            )
+        if (
+            not isinstance(self.dead_after_samples, int)
+            or isinstance(self.dead_after_samples, bool)
+            or self.dead_after_samples < 0
+        ):
+            raise ValueError(
+                f"VQConfig.dead_after_samples must be an int >= 0, got {self.dead_after_samples!r}"
+            )
         if not isinstance(self.seed, int) or isinstance(self.seed, bool):
             raise ValueError(f"VQConfig.seed must be an int, got {self.seed!r}")
 
@@ -121,6 +141,21 @@ def kmeans(x: Tensor, k: int, iters: int, generator: torch.Generator) -> tuple[T
             c[empty] = x[far]
     assign = _sq_distances(x, c).argmin(1)
     return c, torch.bincount(assign, minlength=k).float()
+
+
+def _farthest(x: Tensor, centres: Tensor, k: int) -> Tensor:
+    """Indices of ``k`` points of ``x``, greedily the farthest from ``centres`` and from each other
+    (each pick becomes a centre): where a codebook covers the data worst."""
+    if centres.shape[0]:
+        d2 = _sq_distances(x, centres).min(-1).values.clamp_min(0)
+    else:
+        d2 = torch.full((x.shape[0],), float("inf"), device=x.device)
+    picks = []
+    for _ in range(min(k, x.shape[0])):
+        i = int(d2.argmax())
+        picks.append(i)
+        d2 = torch.minimum(d2, _sq_distances(x, x[i : i + 1]).squeeze(-1).clamp_min(0))
+    return torch.tensor(picks, dtype=torch.long, device=x.device)
 
 
 def recon_head(dim: int, hidden: int) -> nn.Sequential:
@@ -292,20 +327,27 @@ class VectorQuantizer(CodeUsage, nn.Module):
             smoothed = (self.ema_count + cfg.eps) / (n + k * cfg.eps) * n
             self.codebook.data.copy_(self.ema_sum / smoothed.unsqueeze(-1))
         used = counts > 0
-        self.idle_steps.add_(1).masked_fill_(used, 0)
+        # the restart timer counts steps, or samples with dead_after_samples
+        self.idle_steps.add_(z.shape[0] if cfg.dead_after_samples else 1).masked_fill_(used, 0)
         self.unused_steps.add_(1).masked_fill_(used, 0)
-        dead = self.idle_steps >= cfg.dead_after
+        dead = self.idle_steps >= (cfg.dead_after_samples or cfg.dead_after)
         if bool(dead.any()):
             self._restart(dead)
 
     @torch.no_grad()
     def _restart(self, dead: Tensor) -> None:
-        """Move dead codes onto distinct newest encoder outputs (plus a little noise)."""
-        data = self._recent(self.cfg.restart_window)
+        """Move dead codes onto distinct encoder outputs (plus a little noise): random newest ones,
+        or (restart="worst") the stored ones worst covered by the live codes."""
         n_dead = int(dead.sum())
-        n = data.shape[0]
         gen = self._gen()
-        pick = torch.randperm(n, generator=gen, device=data.device)[:n_dead]
+        if self.cfg.restart == "worst":
+            data = self._recent()
+            pick = _farthest(data, self.codebook[~dead], n_dead)
+            n = data.shape[0]
+        else:
+            data = self._recent(self.cfg.restart_window)
+            n = data.shape[0]
+            pick = torch.randperm(n, generator=gen, device=data.device)[:n_dead]
         if n_dead > n:  # more dead codes than fresh points: repeat some (the noise separates them)
             extra = torch.randint(n, (n_dead - n,), generator=gen, device=data.device)
             pick = torch.cat([pick, extra])

@@ -225,7 +225,11 @@ def _frozen_models(old: Any, new: Any) -> tuple[Any, Any]:
     was ``vq``), and the FSQ settings count only when both runs use ``quantizer=fsq``."""
     if not isinstance(old, Mapping) or not isinstance(new, Mapping):
         return old, new
-    old, new = {"quantizer": "vq", **old}, dict(new)
+    # keys added later, at the values every run had before they existed
+    added = {"quantizer": "vq", "stage1_future": "hindsight", "conditional": False}
+    old, new = {**added, **old}, dict(new)
+    if isinstance(old.get("vq"), Mapping):
+        old["vq"] = {"restart": "recent", "dead_after_samples": 0, **old["vq"]}
     if old["quantizer"] != "fsq" or new["quantizer"] != "fsq":
         old.pop("fsq", None)
         new.pop("fsq", None)
@@ -1001,9 +1005,17 @@ class ContinualTrainer:
         for name, value in composition.items():  # what selective capture is meant to raise
             if value is not None:
                 scalars[f"sampler/{name}"] = float(value)
+        diagnostics = None
+        if bool((ids >= 0).any()):  # does the clustering give CAPS leverage (whole buffer)?
+            from caps_rl.clustering.diagnostics import cluster_diagnostics, headline
+
+            critical = stored_column(self.rb, ("meta", "critical"))
+            diagnostics = headline(cluster_diagnostics(ids, families, critical, k))
+            scalars.update({f"clusters/{name}": v for name, v in diagnostics.items()})
         return {
             "scalars": scalars,
             "composition": composition,
+            "diagnostics": diagnostics,
             "counts": counts,
             "probs": cs["probs"],
             "weights": cs["weights"],
@@ -1151,6 +1163,8 @@ class ContinualTrainer:
         rec["max_cluster_probability"] = float(st["probs"].max()) if len(st["probs"]) else None
         rec["buffer_cluster_entropy"] = st["composition"]["cluster_entropy"]
         rec["buffer_rare_share"] = st["composition"]["rare_share"]
+        if st["diagnostics"] is not None:
+            rec["clusters"] = st["diagnostics"]
         lap("sampler_log")
         self._phase(r, "stage2")
         m = self.stage2(r)
@@ -1381,6 +1395,17 @@ class ContinualTrainer:
             f"({s['overwritten']} overwritten), {s['refused']} refused (non-finite), "
             f"{s['dropped_episodes']} episodes dropped; clusters used: {s['clusters_used']}/{s['num_clusters']}"
         )
+        clusters = next((h["clusters"] for h in reversed(s["history"]) if "clusters" in h), None)
+        if clusters:
+            lift = clusters.get("alpha_1.0/critical_lift")
+            rare = clusters.get("alpha_1.0/rare_lift")
+            lines.append(
+                f"clusters of the final buffer: perplexity {clusters['buffer_perplexity']:.1f} over "
+                f"{int(clusters['codes_used'])} codes, Gini {clusters['gini']:.2f}; draws at alpha 1: "
+                f"critical {'-' if lift is None else f'{lift:.2f}x'}, rare-family "
+                f"{'-' if rare is None else f'{rare:.2f}x'} the buffer's share; NMI with the "
+                f"oracle id {clusters['nmi_oracle']:.2f}"
+            )
         if s.get("selective"):
             sc = s["selective"]
             ent, rare = sc["buffer_cluster_entropy"], sc["buffer_rare_share"]
