@@ -261,6 +261,19 @@ class LoggerConfig:
 
 
 @dataclass
+class OfflineConfig:
+    """An offline grid cell (caps_rl.experiments.offline_cell): stage I and stage II once on a
+    fixed dataset instead of a continual run. Set by the offline presets; null for a continual run."""
+
+    dataset: str | None = None  # a dataset of scripts/collect.py: its name under $CAPS_RL_DATA
+    # (default <repo>/data) or a path
+    episodes: int | None = None  # its first n episodes (None: all)
+    build: str | None = None  # the command that builds the dataset (said when it is missing)
+    # deferred re-weighting: this fraction of stage II's steps draws uniformly before the sampler's
+    uniform_first: float = 0.0
+
+
+@dataclass
 class TrainConfig:
     """The whole continual run: ``rounds`` x (collect -> stage I -> stage II -> eval -> checkpoint)."""
 
@@ -290,6 +303,7 @@ class TrainConfig:
     stage2: Stage2Params = field(default_factory=Stage2Params)
     eval: EvalConfig = field(default_factory=EvalConfig)
     logger: LoggerConfig = field(default_factory=LoggerConfig)
+    offline: OfflineConfig = field(default_factory=OfflineConfig)
 
 
 def register() -> None:
@@ -398,6 +412,10 @@ def validate(cfg: TrainConfig) -> None:
     if not is_device(cfg.device):
         raise ConfigError("device", f"unknown device {cfg.device!r}; valid: {DEVICES}")
     _number("keep_checkpoints", cfg.keep_checkpoints, 1, integer=True)
+    off = cfg.offline
+    if off.episodes is not None:
+        _number("offline.episodes", off.episodes, 1, integer=True)
+    _number("offline.uniform_first", off.uniform_first, 0.0, 1.0)
     _choice("perception", cfg.perception, PERCEPTIONS)
     if not isinstance(cfg.noise, NoiseParams):
         raise ConfigError("noise", f"must be a NoiseParams, got {cfg.noise!r}")

@@ -153,6 +153,14 @@ logger:
   project: caps-rl
   dir: null           # default: run_dir
 
+# an offline grid cell on a fixed dataset (set by the offline presets, configs/preset/offline_*.yaml;
+# scripts/benchmark.py runs them; continual_train.py refuses a set offline.dataset)
+offline:
+  dataset: null         # a scripts/collect.py dataset: name under $CAPS_RL_DATA (default data/) or path
+  episodes: null        # its first n episodes (null: all)
+  build: null           # the command that builds it (said when it is missing)
+  uniform_first: 0.0    # deferred re-weighting: this fraction of stage II draws uniformly first
+
 # a run writes only into run_dir: no outputs/ folder, no working-dir change
 hydra:
   run:

@@ -49,6 +49,9 @@ variants:
   # situations perfectly. Rare families are 7 % of a buffer; these ids raise them to 22 % of the draws
   # at alpha 0.5 and 45 % at alpha 1, where the VQ's leave them at 7 %.
   caps_oracle: [sampler.name=caps_oracle, sampler.alpha=0.5]
+  # deferred re-weighting (offline presets): uniform draws for the first half of stage II, then CAPS
+  caps_deferred: [sampler.name=caps, sampler.alpha=0.5, offline.uniform_first=0.5]
+  caps_oracle_deferred: [sampler.name=caps_oracle, sampler.alpha=0.5, offline.uniform_first=0.5]
   # stage I designs (buffer_composition.py data=... variants=... scores them offline first)
   caps_restart: [sampler.name=caps, sampler.alpha=0.5, model.vq.restart=worst, model.vq.dead_after_samples=4800]
   caps_cvq: [sampler.name=caps, sampler.alpha=0.5, model.conditional=true]

@@ -303,12 +303,20 @@ def run_cell(grid: GridConfig, variant: str, seed: int, print_fn=print) -> dict:
         from caps_rl.train.trainer import ContinualTrainer
 
         cfg = compose_train_config(cell_overrides(grid, variant, seed))
-        print_fn(f"[grid] cell {variant} seed {seed}: {cfg.rounds} rounds in {cfg.run_dir}")
         t_train = time.perf_counter()
-        summary = ContinualTrainer(cfg, print_fn=print_fn).run()
+        if cfg.offline.dataset is not None:  # an offline preset: stage I and II on a dataset
+            from caps_rl.experiments.offline_cell import train_offline_cell
+
+            print_fn(f"[grid] offline cell {variant} seed {seed} in {cfg.run_dir}")
+            summary = train_offline_cell(cfg, print_fn=print_fn)
+            planner = summary["planner"]
+            record["dataset"] = summary["dataset"]
+        else:
+            print_fn(f"[grid] cell {variant} seed {seed}: {cfg.rounds} rounds in {cfg.run_dir}")
+            summary = ContinualTrainer(cfg, print_fn=print_fn).run()
+            last = summary["rounds"] - 1
+            planner = Path(cfg.run_dir) / "models" / f"round_{last:04d}" / "planner.pt"
         train_s = time.perf_counter() - t_train
-        last = summary["rounds"] - 1
-        planner = Path(cfg.run_dir) / "models" / f"round_{last:04d}" / "planner.pt"
         evals = {
             s: cell_eval(
                 grid,

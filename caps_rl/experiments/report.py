@@ -162,6 +162,7 @@ def summarize(cells: Iterable[Mapping], suite: str = "bench220") -> dict:
     from caps_rl.sim.scenarios import FAMILIES, RARE_FAMILIES
 
     out: dict[str, dict] = {}
+    cells = list(cells)
     groups = _by_variant(cells, suite)
     for variant, group in sorted(groups.items()):
         entry: dict = {"seeds": [c["cell"]["seed"] for c in group]}
@@ -181,11 +182,18 @@ def summarize(cells: Iterable[Mapping], suite: str = "bench220") -> dict:
         if variant != base and base in groups and variant != EXPERT_ROW:
             for m in ("sr", "ds"):
                 out[variant][f"{m}_vs_{base}"] = _paired(group, groups[base], suite, m)
-    return {
+    out_summary = {
         "suite": suite,
         "ci": {"level": CI_LEVEL, "resamples": N_BOOT, "seed": BOOT_SEED},
         "samplers": out,
     }
+    datasets = {
+        (c["dataset"]["episodes"], c["dataset"]["samples"]) for c in cells if c.get("dataset")
+    }
+    if len(datasets) == 1:  # an offline preset: every cell trained on the same fixed dataset
+        ((episodes, samples),) = datasets
+        out_summary["dataset"] = {"episodes": episodes, "samples": samples}
+    return out_summary
 
 
 # ----------------------------------------------------------------------------- formatting
@@ -697,6 +705,8 @@ def write_report(results_dir: str | Path, preset: str, docs: str | Path) -> dict
         "ci": bench["ci"],
         "val": val["samplers"],
     }
+    if "dataset" in bench:  # an offline preset: the fixed dataset its cells trained on
+        summary["dataset"] = bench["dataset"]
     out = Path(results_dir) / preset / SUMMARY_FILE
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(_dump(summary))

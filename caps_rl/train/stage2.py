@@ -166,6 +166,8 @@ def stage1_config_from_dict(d: dict):
         vq_weight=d.get("vq_weight", 1.0),
         quantizer=d.get("quantizer", "vq"),
         fsq=FSQConfig(**d["fsq"]) if d.get("fsq") is not None else FSQConfig(),
+        future=d.get("future", "hindsight"),  # saved before the designs existed: the paper's
+        conditional=d.get("conditional", False),
     )
 
 

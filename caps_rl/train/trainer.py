@@ -53,6 +53,7 @@ from tensordict import TensorDictBase
 
 from caps_rl.config import (
     CHECKPOINT_MARKER,
+    ConfigError,
     TrainConfig,
     as_dict,
     beta_at,
@@ -409,6 +410,12 @@ class ContinualTrainer:
         print_fn: Callable[[str], None] = print,
     ) -> None:
         self.cfg: TrainConfig = to_config(cfg)
+        if self.cfg.offline.dataset is not None:
+            raise ConfigError(
+                "offline.dataset",
+                f"{self.cfg.offline.dataset!r} makes this an offline grid cell: run it with "
+                "scripts/benchmark.py (caps_rl.experiments.offline_cell), not as a continual run",
+            )
         self.resume_from = check_resume(self.cfg)
         # the learner's perception (collection and every evaluation; {} = privileged)
         self.perception_kwargs = perception_kwargs(self.cfg.perception, self.cfg.noise)

@@ -192,3 +192,66 @@ def test_configs_round_trip_through_dicts():
         Stage1Config.from_dict({"bogus": 1})
     with pytest.raises(ValueError, match="PlannerConfig.encoder.*d_modle"):
         PlannerConfig.from_dict({"encoder": {"d_modle": 64}})
+
+
+def designed_stage1(seed=0, **kwargs):
+    torch.manual_seed(seed)
+    cfg = Stage1Config(
+        encoder=EncoderConfig(use_future=True, **SMALL_ENC),
+        decoder=DecoderConfig(**SMALL_DEC),
+        vq=VQConfig(n_codes=16, recon_hidden=32),
+        **kwargs,
+    )
+    return Stage1Model(cfg)
+
+
+def test_expert_future_encodes_and_rebuilds_the_expert_plan(make_scene):
+    td = make_scene(6, seed=4)
+    other = td.clone()
+    other["ego_future"] = td["ego_future"] + 3.0  # the executed future differs
+    hindsight, expert = designed_stage1(), designed_stage1(future="expert")
+    for m in (hindsight, expert):
+        fit(m, td, steps=2)
+        m.eval()
+    assert not torch.equal(hindsight.encode(other), hindsight.encode(td))
+    assert torch.equal(expert.encode(other), expert.encode(td))  # reads expert_plan only
+    moved = td.clone()
+    moved["expert_plan"] = td["expert_plan"] + 3.0
+    assert not torch.equal(expert.encode(moved), expert.encode(td))
+    # the target is the expert plan: the loss does not move with the executed future
+    torch.testing.assert_close(expert(other)["planner_loss"], expert(td)["planner_loss"])
+    with pytest.raises(ValueError, match="future"):
+        Stage1Config(future="learner")
+
+
+def test_conditional_vq_gets_a_stop_gradient_past_token(make_scene):
+    td = make_scene(8, seed=5)
+    model = designed_stage1(conditional=True)
+    out = model(td)
+    assert torch.isfinite(out["context_loss"]) and out["codes"].shape == (8,)
+    # the conditional decoder's loss reaches the future-aware encoder through the code, and not
+    # the past-only encoder (stop-gradient): that one learns from its own prediction only
+    model.zero_grad()
+    td_ = model._with_future(td)
+    ctx, past = model._context(model.vq(model.encoder.encode_ego(td_)).z_q, td_)
+    model.decoder.loss(ctx, td_, td["ego_future"], td["ego_future_mask"])["total"].mean().backward()
+    assert model.encoder.ego_subgraph.out.weight.grad.abs().sum() > 0
+    assert all(p.grad is None for p in model.context_encoder.parameters())
+    model.zero_grad()
+    out = model(td)
+    out["loss"].backward()
+    assert model.context_encoder.ego_subgraph.out.weight.grad.abs().sum() > 0
+    assert model.context_decoder.traj_head[0].weight.grad.abs().sum() > 0
+    # the past-only encoder never reads a future: cluster ids come from the future-aware token
+    model.eval()
+    other = td.clone()
+    other["ego_future"] = td["ego_future"].flip(1)
+    assert torch.equal(
+        model.context_encoder.encode_ego(other), model.context_encoder.encode_ego(td)
+    )
+    assert torch.equal(model.assign(td), model.vq.assign(model.encoder.encode_ego(td)))
+    # the saved model round-trips
+    clone = designed_stage1(seed=7, conditional=True)
+    clone.load_state_dict(model.state_dict())
+    clone.eval()
+    assert torch.equal(clone.reconstruct(td).plan, model.reconstruct(td).plan)

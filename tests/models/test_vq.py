@@ -148,6 +148,8 @@ def test_kmeans_with_fewer_points_than_clusters():
         ({"beta": -0.1}, "beta"),
         ({"dead_after": 0}, "dead_after"),
         ({"use_ema": "yes"}, "use_ema"),
+        ({"restart": "oldest"}, "restart"),
+        ({"dead_after_samples": -1}, "dead_after_samples"),
     ],
 )
 def test_config_validation(kwargs, field):
@@ -159,3 +161,41 @@ def test_wrong_input_shape():
     vq = VectorQuantizer(DIM)
     with pytest.raises(ValueError, match="16"):
         vq(torch.randn(4, 8))
+
+
+def test_dead_after_samples_counts_samples_not_steps():
+    """A code is dead after dead_after_samples training samples without one: at batch 256 and
+    1,000 samples it dies within 4 steps, at batch 8 not within 100 steps (800 samples)."""
+    mix = Mixture(seed=3)
+    for batch, steps, dies in ((256, 4, True), (8, 100, False)):
+        vq = VectorQuantizer(DIM, VQConfig(n_codes=64, dead_after=10_000, dead_after_samples=1000))
+        train(vq, mix, steps=1)
+        with torch.no_grad():  # banish one code far from the data: no sample is assigned to it
+            vq.codebook[0] += 1000.0
+            vq.ema_sum[0] = vq.codebook[0] * vq.ema_count[0]
+        train(vq, mix, steps=steps, batch=batch)
+        assert (vq.restarts > 0) == dies, (batch, vq.restarts)
+
+
+def test_worst_restart_goes_where_the_codebook_covers_the_data_worst():
+    """4 codes die while a few samples of modes no live code covers are recent: "worst" restarts
+    them on those modes, "recent" on random recent outputs, mostly of the covered modes."""
+    mix = Mixture(seed=4)
+    on_uncovered = {}
+    for restart in ("recent", "worst"):
+        vq = VectorQuantizer(DIM, VQConfig(n_codes=64, dead_after=3, restart=restart, seed=1))
+        vq.train()
+        vq(mix.sample(4096, range(60)))  # k-means init on 60 of the 64 modes
+        with torch.no_grad():
+            vq.codebook[:4] += 1000.0  # 4 codes die
+            vq.ema_sum[:4] = vq.codebook[:4] * vq.ema_count[:4, None]
+        uncovered = torch.cdist(mix.centres, vq.codebook[4:]).amin(1) > 0.5
+        assert uncovered.sum() >= 4
+        modes = uncovered.nonzero().flatten()
+        rare = mix.sample(64, modes)  # a few recent samples of the uncovered modes
+        for _ in range(3):
+            vq(torch.cat([mix.sample(192, (~uncovered).nonzero().flatten()), rare]))
+        assert vq.restarts >= 4
+        dist = torch.cdist(vq.codebook[:4], mix.centres[modes]).amin(1)
+        on_uncovered[restart] = int((dist < 0.5).sum())
+    assert on_uncovered["worst"] == 4 and on_uncovered["recent"] < 4, on_uncovered

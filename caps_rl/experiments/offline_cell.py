@@ -1,0 +1,248 @@
+"""One offline grid cell: the paper's setting on a fixed dataset (stage I once, stage II once).
+
+The continual cells of the `bench` preset collect their own data; an offline cell (a preset whose
+``offline.dataset`` is set) reads the first ``offline.episodes`` episodes of a fixed dataset built
+by ``scripts/collect.py`` (caps_rl.data.dataset), then, with the variant's sampler:
+
+1. stage I on the whole dataset (the samplers that need it: a fresh stage I of the variant's
+   design, ``stage1.steps`` x ``stage1.batch_size`` uniform draws, then every sample labelled), or
+   k-means for the trajectory baselines;
+2. stage II, ``stage2.steps`` x ``stage2.batch_size`` draws through the sampler; with
+   ``offline.uniform_first`` = f > 0, the first f of the steps draw uniformly and the sampler takes
+   over for the rest (deferred re-weighting, Cao et al. 2019).
+
+Crash-safe by phase: stage I's model and cluster ids, then the planner, are written atomically
+into the run dir as each phase ends, with the config they belong to; a re-run of the same cell
+skips the finished phases (the phases are seeded from the cell's seed alone, so a re-run redoes
+an interrupted phase bit for bit on one machine). Another config in the same run dir is refused.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import time
+from dataclasses import asdict, replace
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from caps_rl.config import ConfigError, TrainConfig, as_dict, stage1_config
+
+DATA_ENV = "CAPS_RL_DATA"  # where named datasets live (default: <repo>/data)
+REPO_ROOT = Path(__file__).resolve().parents[2]
+SEED_STRIDE = 1009  # phase seeds: (seed * stride) * 4 + salt, the trainer's round-0 rule
+CELL_CONFIG = "offline_cell.json"
+
+
+def datasets_dir() -> Path:
+    return Path(os.environ.get(DATA_ENV) or REPO_ROOT / "data")
+
+
+def dataset_path(name: str) -> Path:
+    """A dataset's directory: ``name`` itself if it is a path to one, else ``$CAPS_RL_DATA/name``."""
+    from caps_rl.data.dataset import is_dataset_dir
+
+    given = Path(name).expanduser()
+    if given.is_absolute() or is_dataset_dir(given):
+        return given
+    return datasets_dir() / name
+
+
+def check_dataset(cfg: TrainConfig) -> Path:
+    """The cell's dataset directory, checked to hold ``offline.episodes`` episodes; a ConfigError
+    naming ``offline.dataset`` (with the command that builds it) or ``offline.episodes``."""
+    from caps_rl.data.dataset import dataset_info, is_dataset_dir
+
+    path = dataset_path(cfg.offline.dataset)
+    if not is_dataset_dir(path):
+        raise ConfigError(
+            "offline.dataset",
+            f"{str(path)!r} is not a dataset (set ${DATA_ENV} or build it: "
+            f"{cfg.offline.build or 'scripts/collect.py suite=train_mix ... output=' + str(path)})",
+        )
+    try:
+        dataset_info(path, cfg.offline.episodes)
+    except ValueError as exc:
+        raise ConfigError("offline.episodes", str(exc).partition(": ")[2] or str(exc)) from None
+    return path
+
+
+def _seed(cfg: TrainConfig, salt: int) -> int:
+    return (cfg.seed * SEED_STRIDE) * 4 + salt
+
+
+def _phase_cfg(cfg: TrainConfig, params, salt: int) -> dict:
+    return {
+        **asdict(params),
+        "device": cfg.device,
+        "progress": cfg.progress,
+        "seed": _seed(cfg, salt),
+    }
+
+
+def _write_atomic(path: Path, obj: Any) -> None:
+    from caps_rl.train.stage2 import save_checkpoint
+
+    if path.suffix == ".json":
+        tmp = path.with_name(f".{path.name}.tmp")
+        tmp.write_text(json.dumps(obj, indent=1, sort_keys=True, default=str))
+        os.replace(tmp, path)
+    else:
+        save_checkpoint(path, obj)
+
+
+def train_offline_cell(cfg: TrainConfig, print_fn=print) -> dict:
+    """Train one offline cell into ``cfg.run_dir``; returns ``{"history": [record], "planner":
+    path, "dataset": {...}}`` (one record: the phases' figures, as a trainer round's)."""
+    from caps_rl.clustering.diagnostics import cluster_diagnostics, headline
+    from caps_rl.data.buffer import scratch_for, stored_column, write_clusters
+    from caps_rl.data.dataset import load_dataset
+    from caps_rl.models.planner import Planner, PlannerConfig, Stage1Model
+    from caps_rl.train.common import make_ema, make_optimizer
+    from caps_rl.train.stage1 import run_stage1
+    from caps_rl.train.stage2 import load_stage1, planner_entries, run_stage2
+    from caps_rl.train.trainer import _make_strategy
+
+    path = check_dataset(cfg)
+    run_dir = Path(cfg.run_dir)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    mine = as_dict(cfg)
+    saved = run_dir / CELL_CONFIG
+    if saved.is_file():
+        old = json.loads(saved.read_text())
+        if {k: v for k, v in old.items() if k != "progress"} != {
+            k: v for k, v in json.loads(json.dumps(mine, default=str)).items() if k != "progress"
+        }:
+            raise ConfigError(
+                "run_dir", f"{str(run_dir)!r} holds an offline cell of another config"
+            )
+    else:
+        _write_atomic(saved, mine)
+    if cfg.threads > 0:
+        torch.set_num_threads(cfg.threads)
+    rec: dict[str, Any] = {"round": 0}
+    t0 = time.perf_counter()
+    scratch = scratch_for(run_dir / "buffer")
+    try:
+        from caps_rl.data.dataset import dataset_info
+
+        info = dataset_info(path, cfg.offline.episodes)
+        strategy = _make_strategy(
+            replace(cfg, buffer=replace(cfg.buffer, capacity=info["samples"]))
+        )
+        rb, _ = load_dataset(
+            path,
+            episodes=cfg.offline.episodes,
+            sampler=strategy.sampler,
+            batch_size=cfg.stage2.batch_size,
+            scratch_dir=scratch,
+        )
+        rec.update(buffer=len(rb), samples=len(rb), load_s=time.perf_counter() - t0)
+        print_fn(f"[offline] {path.name}: {info['episodes']} episodes, {len(rb)} samples")
+        m = cfg.model
+        torch.manual_seed(cfg.seed)
+        tick = time.perf_counter()
+        s1_file, ids_file = run_dir / "stage1.pt", run_dir / "cluster_ids.pt"
+        if strategy.needs_stage1:
+            if s1_file.is_file() and ids_file.is_file():
+                model = load_stage1(s1_file)
+                ids = torch.load(ids_file, weights_only=True)
+                write_clusters(rb, torch.arange(len(rb)), ids)  # and the sampler's counts
+                print_fn(f"[offline] stage I done before: {s1_file}")
+            else:
+                model = Stage1Model(
+                    stage1_config(m, strategy.stage1_variant, cfg.sampler.num_clusters)
+                )
+                opt = make_optimizer(model, cfg.stage1)
+                stats = run_stage1(
+                    model, rb, _phase_cfg(cfg, cfg.stage1, 1), optimizer=opt, strategy=strategy
+                )
+                rec["stage1_loss"] = stats.get("loss_last")
+                _write_atomic(
+                    s1_file, {"stage1_cfg": asdict(model.cfg), "stage1": model.state_dict()}
+                )
+                _write_atomic(ids_file, stored_column(rb, "cluster_id"))
+        elif strategy.labels is not None:  # k-means baselines, the oracle: nothing to train
+            strategy.recluster(rb, batch_size=cfg.stage1.relabel_batch_size, progress=cfg.progress)
+        rec["stage1_s"] = time.perf_counter() - tick
+        ids = stored_column(rb, "cluster_id").long()
+        if bool((ids >= 0).any()):
+            rec["clusters"] = headline(
+                cluster_diagnostics(
+                    ids,
+                    stored_column(rb, ("meta", "family")),
+                    stored_column(rb, ("meta", "critical")),
+                    cfg.sampler.num_clusters,
+                )
+            )
+        tick = time.perf_counter()
+        planner_file = run_dir / "planner.pt"
+        if planner_file.is_file():
+            print_fn(f"[offline] stage II done before: {planner_file}")
+            done = json.loads((run_dir / "stage2.json").read_text())
+            rec.update(done)
+        else:
+            torch.manual_seed(cfg.seed)
+            planner = Planner(
+                PlannerConfig(encoder=replace(m.encoder, use_future=False), decoder=m.decoder)
+            )
+            opt = make_optimizer(planner, cfg.stage2)
+            ema = make_ema(planner, cfg.stage2.ema_decay)
+            steps = cfg.stage2.steps
+            first = int(round(cfg.offline.uniform_first * steps))
+            stats: dict[str, Any] = {}
+            if first:  # deferred re-weighting: uniform draws from the same storage first
+                from torchrl.data import RandomSampler, TensorDictReplayBuffer
+
+                uniform = TensorDictReplayBuffer(
+                    storage=rb.storage, sampler=RandomSampler(), batch_size=cfg.stage2.batch_size
+                )
+                run = {**_phase_cfg(cfg, cfg.stage2, 2), "steps": first}
+                stats["uniform"] = run_stage2(planner, opt, uniform, run, ema=ema)
+            if steps - first:
+                run = {**_phase_cfg(cfg, cfg.stage2, 3 if first else 2), "steps": steps - first}
+                stats["sampler"] = run_stage2(planner, opt, rb, run, strategy=strategy, ema=ema)
+            last = stats.get("sampler") or stats.get("uniform") or {}
+            done = {
+                "stage2_loss": last.get("loss_last"),
+                "draw_rare_share": _mean_draw(stats, "draw/rare_share"),
+                "draw_critical_share": _mean_draw(stats, "draw/critical_share"),
+                "stage2_draws": steps * cfg.stage2.batch_size,
+            }
+            deployed = planner if ema is None else ema.module
+            from caps_rl.sim.perception import perception_kwargs
+
+            trained = {"perception": "privileged", **perception_kwargs(cfg.perception, cfg.noise)}
+            _write_atomic(run_dir / "stage2.json", done)
+            _write_atomic(
+                planner_file, {**planner_entries(deployed), "trained_perception": trained}
+            )
+            rec.update(done)
+        rec["stage2_s"] = time.perf_counter() - tick
+    finally:
+        shutil.rmtree(scratch, ignore_errors=True)
+    rec["wall_s"] = time.perf_counter() - t0
+    dataset = {
+        "name": path.name,
+        "episodes": info["episodes"],
+        "samples": info["samples"],
+        "rare_episodes": info["rare_episodes"],
+    }
+    return {"history": [rec], "planner": planner_file, "dataset": dataset, "rounds": 1}
+
+
+def _mean_draw(stats: dict, key: str) -> float | None:
+    """A draw share over both parts of stage II, weighted by their steps."""
+    parts = [(s.get(key), s.get("steps", 0)) for s in stats.values() if s.get(key) is not None]
+    total = sum(n for _, n in parts)
+    if not parts:
+        return None
+    if not total:
+        return parts[-1][0]
+    return sum(v * n for v, n in parts) / total
+
+
+__all__ = ["DATA_ENV", "check_dataset", "dataset_path", "datasets_dir", "train_offline_cell"]

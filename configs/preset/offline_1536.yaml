@@ -1,0 +1,27 @@
+# @package _global_
+# An offline cell (scripts/benchmark.py preset=offline_1536): stage I once and stage II once on the
+# first 1536 episodes of the fixed train_mix dataset of 6,144 expert-driven episodes (the data-scale
+# ladder's rungs are its prefixes). Build it once (about 40 min on 2 workers, 17 GB):
+#   python scripts/collect.py suite=train_mix episodes=6144 seed=0 save_every=96 workers=2 output=data/train_mix_6144_s0
+# The model is the bench preset's (configs/continual_train.yaml). Stage I: three passes over the
+# data at batch 32 (the bench cell's 600 x 32 on about 6k samples). Stage II: PROVISIONAL, to be
+# sized by the val learning curve (SR on val against draws, uniform and caps): until then the bench
+# cell's 1,600 x 64 draws scaled by sqrt(size / 96).
+progress: false
+stage1:
+  steps: 8900
+  batch_size: 32
+stage2:
+  steps: 6400
+  batch_size: 64
+eval:
+  every: 0
+  workers: 2
+  batch: 8
+  videos: 0
+logger:
+  mode: disabled
+offline:
+  dataset: train_mix_6144_s0
+  episodes: 1536
+  build: python scripts/collect.py suite=train_mix episodes=6144 seed=0 save_every=96 workers=2 output=data/train_mix_6144_s0

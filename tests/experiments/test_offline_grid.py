@@ -1,0 +1,113 @@
+"""Offline grid cells (caps_rl/experiments/offline_cell.py) on the smoke scale: stage I and II once
+on a fixed dataset, evaluated and cached like the continual cells; a cell killed after stage I
+resumes to the same planner; a missing dataset is a one-line error with the command that builds it."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+from caps_rl.config import ConfigError
+from caps_rl.experiments.grid import compose_train_config
+from caps_rl.train.offline import CollectRunConfig, collect_dataset
+
+ROOT = Path(__file__).resolve().parents[2]
+SCRIPT = ROOT / "scripts" / "benchmark.py"
+
+pytestmark = pytest.mark.slow
+
+
+def _bench(tmp_path: Path, data: Path, *args: str) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [
+            sys.executable,
+            str(SCRIPT),
+            "preset=offline_smoke",
+            f"overrides=[offline.dataset={data}]",
+            "final_suites=[val]",
+            "final_limit=2",
+            "eval_workers=0",
+            *args,
+            f"results_dir={tmp_path / 'results'}",
+            f"runs_dir={tmp_path / 'runs'}",
+            f"docs={tmp_path / 'docs' / 'results.md'}",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=1200,
+        cwd=tmp_path,
+    )
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("data") / "offline_smoke"
+    collect_dataset(
+        CollectRunConfig(
+            output=str(out), episodes=4, seed=0, workers=0, max_episode_s=3.0, progress=False
+        )
+    )
+    return out
+
+
+def _weights(path: Path) -> dict:
+    return torch.load(path, weights_only=True)["planner"]
+
+
+def test_offline_cells_run_cache_and_resume(tmp_path, dataset):
+    res = _bench(tmp_path, dataset, "samplers=[uniform,caps,caps_deferred]", "seeds=[0]")
+    assert res.returncode == 0, res.stdout[-3000:] + res.stderr[-3000:]
+    results = tmp_path / "results" / "offline_smoke"
+    cells = sorted(p.name for p in results.glob("*_seed*.json"))
+    assert cells == ["caps_deferred_seed0.json", "caps_seed0.json", "uniform_seed0.json"]
+    caps = json.loads((results / "caps_seed0.json").read_text())
+    samples = caps["dataset"]["samples"]
+    assert caps["dataset"]["episodes"] == 4 and samples > 0
+    assert caps["config"]["offline"]["dataset"] == str(dataset)
+    (rec,) = caps["history"]
+    assert rec["buffer"] == samples and rec["stage2_draws"] == 4 * 8
+    assert rec["clusters"]["codes_used"] >= 1 and 0 <= rec["draw_rare_share"] <= 1
+    assert "clusters" not in json.loads((results / "uniform_seed0.json").read_text())["history"][0]
+    assert len(caps["evals"]["val"]["scenarios"]) == 2 and (results / caps["planner"]).is_file()
+    summary = json.loads((results / "summary.json").read_text())
+    assert summary["dataset"] == {"episodes": 4, "samples": samples}
+
+    # cached: nothing trains again
+    again = _bench(tmp_path, dataset, "samplers=[uniform,caps,caps_deferred]", "seeds=[0]")
+    assert again.returncode == 0 and again.stdout.count("cell skipped") == 3
+
+    # killed after stage I: the cell JSON and the planner are gone, stage I's files stay
+    run_dir = tmp_path / "runs" / "offline_smoke" / "caps_seed0"
+    first = _weights(results / "caps_seed0.planner.pt")
+    (results / "caps_seed0.json").unlink()
+    (run_dir / "planner.pt").unlink()
+    (run_dir / "stage2.json").unlink()
+    res = _bench(tmp_path, dataset, "samplers=[caps]", "seeds=[0]")
+    assert res.returncode == 0, res.stderr[-3000:]
+    assert "stage I done before" in res.stdout
+    for key, value in _weights(results / "caps_seed0.planner.pt").items():
+        assert torch.equal(value, first[key]), key
+
+
+def test_offline_cell_errors_name_the_key(tmp_path, dataset):
+    from caps_rl.experiments.offline_cell import check_dataset
+
+    cfg = compose_train_config(["preset=offline_smoke", f"offline.dataset={tmp_path / 'none'}"])
+    with pytest.raises(ConfigError, match=r"offline.dataset: .*build it: scripts/collect.py"):
+        check_dataset(cfg)
+    cfg = compose_train_config(
+        ["preset=offline_smoke", f"offline.dataset={dataset}", "offline.episodes=9"]
+    )
+    with pytest.raises(ConfigError, match="offline.episodes: .*holds episodes 0..3"):
+        check_dataset(cfg)
+    with pytest.raises(ConfigError, match="offline.uniform_first"):
+        compose_train_config(["preset=offline_smoke", "offline.uniform_first=1.5"])
+    from caps_rl.train.trainer import ContinualTrainer
+
+    with pytest.raises(ConfigError, match="offline.dataset: .*scripts/benchmark.py"):
+        ContinualTrainer(compose_train_config(["preset=offline_smoke", f"run_dir={tmp_path}/r"]))
