@@ -19,10 +19,12 @@ import re
 from dataclasses import dataclass, field, replace
 from typing import Any
 
+from caps_rl.data.sampler import UNLABELLED_MODES, WEIGHTINGS
 from caps_rl.models.decoder import DecoderConfig
 from caps_rl.models.encoder import EncoderConfig
 from caps_rl.models.fsq import FSQConfig
 from caps_rl.models.planner import QUANTIZERS, STAGE1_FUTURES
+from caps_rl.models.rvq import RVQConfig
 from caps_rl.models.vq import VQConfig
 from caps_rl.sim.perception import PERCEPTIONS, NoiseParams
 
@@ -48,8 +50,6 @@ SAMPLERS = (
     "anchor",
     "per",
 )
-WEIGHTINGS = ("inverse", "effective_number")
-UNLABELLED_MODES = ("cluster", "max")
 LOGGER_MODES = ("offline", "online", "disabled")
 EVAL_SUITES = ("quick", "val", "bench220")
 # W&B's own spellings of WANDB_MODE -> ours
@@ -145,7 +145,8 @@ class SamplerConfig:
     num_clusters: int = 64  # K of the VQ codebook / k-means
     alpha: float = 1.0  # priority n_c ** -alpha (1 balanced, 0 uniform)
     beta: float = 0.0  # importance-weight exponent (0: no weights)
-    weighting: str = "inverse"  # inverse | effective_number
+    weighting: str = "inverse"  # inverse | effective_number | nested (two-level ids)
+    nested_inner: int = 8  # weighting=nested: inner clusters per outer one (ids o * inner + i)
     effective_number_beta: float = 0.999  # b of (1 - b) / (1 - b ** n_c)
     # priority of unlabelled samples (cluster_id -1): "cluster" (pooled as one more cluster), "max"
     # (the rarest live cluster's), or a number >= 0 (absolute per-item priority)
@@ -168,6 +169,7 @@ class ModelConfig:
     quantizer: str = "vq"  # stage I's quantiser: vq (codebook, model.vq) | fsq (grid, model.fsq)
     vq: VQConfig = field(default_factory=VQConfig)
     fsq: FSQConfig = field(default_factory=FSQConfig)  # prod(levels) codes
+    rvq: RVQConfig = field(default_factory=RVQConfig)  # quantizer=rvq: outer x inner codes
     vq_weight: float = 1.0  # weight of the quantiser's loss (VQ or FSQ) in stage I
     # what stage I's code encodes (caps_rl.models.planner.Stage1Config): the ego future it sees and
     # rebuilds (hindsight | expert), and conditional VQ (the decoder also gets a past-only token)
@@ -349,6 +351,7 @@ def to_config(cfg: Any) -> TrainConfig:
                     "DecoderConfig": "model.decoder",
                     "VQConfig": "model.vq",
                     "FSQConfig": "model.fsq",
+                    "RVQConfig": "model.rvq",
                     "NoiseParams": "noise",
                 }[m[1]]
                 raise ConfigError(f"{part}.{m[2]}", msg) from None
@@ -471,6 +474,14 @@ def validate(cfg: TrainConfig) -> None:
     _number("sampler.alpha", s.alpha, 0.0)
     _number("sampler.beta", s.beta, 0.0, 1.0)
     _choice("sampler.weighting", s.weighting, WEIGHTINGS)
+    if s.weighting == "nested":
+        _number("sampler.nested_inner", s.nested_inner, 1, integer=True)
+        if s.num_clusters % s.nested_inner:
+            raise ConfigError(
+                "sampler.nested_inner",
+                f"{s.nested_inner} must divide sampler.num_clusters={s.num_clusters} (ids are "
+                "outer * nested_inner + inner)",
+            )
     _number(
         "sampler.effective_number_beta",
         s.effective_number_beta,
@@ -565,6 +576,7 @@ def stage1_config(m: ModelConfig, variant: str = "caps", n_codes: int | None = N
         vq_weight=m.vq_weight,
         quantizer=m.quantizer,
         fsq=m.fsq,
+        rvq=m.rvq,
         future=m.stage1_future,
         conditional=m.conditional,
     )
@@ -573,7 +585,14 @@ def stage1_config(m: ModelConfig, variant: str = "caps", n_codes: int | None = N
 def check_codes(m: ModelConfig, num_clusters: int, why: str) -> None:
     """The stage I quantiser labels ``num_clusters`` clusters: ``model.vq.n_codes`` (vq) or
     ``prod(model.fsq.levels)`` (fsq) must equal it; ConfigError naming that key otherwise."""
-    if m.quantizer == "fsq":
+    if m.quantizer == "rvq":
+        if m.rvq.n_codes != num_clusters:
+            raise ConfigError(
+                "model.rvq",
+                f"outer {m.rvq.outer} x inner {m.rvq.inner} = {m.rvq.n_codes} codes must equal "
+                f"sampler.num_clusters={num_clusters} {why}",
+            )
+    elif m.quantizer == "fsq":
         if m.fsq.n_codes != num_clusters:
             raise ConfigError(
                 "model.fsq.levels",

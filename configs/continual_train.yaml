@@ -78,7 +78,9 @@ sampler:
   num_clusters: 64
   alpha: 1.0
   beta: 0.0
-  weighting: inverse
+  weighting: inverse  # inverse | effective_number | nested (two-level ids: priority on the inner
+                      # cluster within the outer one, sampler.nested_inner per outer; model.quantizer=rvq)
+  nested_inner: 8
   effective_number_beta: 0.999
   unlabelled_priority: cluster
 
@@ -109,6 +111,10 @@ model:
                         # (the stored outputs worst covered by the live codes, spread greedily)
     dead_after_samples: 0  # > 0: dead after this many training samples unassigned (not dead_after
                         # steps): a round's worth (e.g. 4800 = 150 x 32) lets a small code live
+  rvq:                  # model.quantizer=rvq: a two-level codebook, outer x inner = num_clusters
+    outer: 8            # codes of the token (each level a VQ with the model.vq settings)
+    inner: 8            # codes of what the outer code leaves; with sampler.weighting=nested and
+                        # sampler.nested_inner=8 the priority is on the inner code within the outer
   fsq:
     levels: [4, 4, 4]   # L_i per projected dim; even L is offset by half a step as in the paper
     live_window: 5      # [stage I steps] a code used this recently counts as live (like dead_after)

@@ -59,6 +59,9 @@ variants:
   caps_cvq_restart: [sampler.name=caps, sampler.alpha=0.5, model.conditional=true, model.vq.restart=worst, model.vq.dead_after_samples=4800]
   caps_expert_restart: [sampler.name=caps, sampler.alpha=0.5, model.stage1_future=expert, model.vq.restart=worst, model.vq.dead_after_samples=4800]
   caps_cvq_expert: [sampler.name=caps, sampler.alpha=0.5, model.conditional=true, model.stage1_future=expert]
+  caps_rvq: [sampler.name=caps, sampler.alpha=0.5, model.quantizer=rvq, sampler.weighting=nested]
+  caps_rvq_restart: [sampler.name=caps, sampler.alpha=0.5, model.quantizer=rvq, sampler.weighting=nested, model.vq.restart=worst, model.vq.dead_after_samples=4800]
+  caps_cvq_expert_rvq_restart: [sampler.name=caps, sampler.alpha=0.5, model.conditional=true, model.stage1_future=expert, model.quantizer=rvq, sampler.weighting=nested, model.vq.restart=worst, model.vq.dead_after_samples=4800]
   caps_cvq_expert_restart: [sampler.name=caps, sampler.alpha=0.5, model.conditional=true, model.stage1_future=expert, model.vq.restart=worst, model.vq.dead_after_samples=4800]
   caps_oracle_alpha1: [sampler.name=caps_oracle, sampler.alpha=1.0]
   # issue 9's open question: does a larger planner turn the oracle's trade into a gain? The bench budget

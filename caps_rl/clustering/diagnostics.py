@@ -67,9 +67,13 @@ def cluster_diagnostics(
     critical: Tensor,
     n_codes: int,
     alphas: tuple[float, ...] = ALPHAS,
+    nested_inner: int | None = None,
 ) -> dict:
     """The figures above for cluster ids ``[N]`` (-1: unlabelled, left out), ``meta.family`` ``[N]``
-    and ``meta.critical`` ``[N]``; fractions in [0, 1]; None where nothing is labelled."""
+    and ``meta.critical`` ``[N]``; fractions in [0, 1]; None where nothing is labelled.
+
+    nested_inner: the draws of the sampler's ``weighting="nested"`` (ids ``o * nested_inner + i``:
+    an outer cluster drawn ~ n_o ** (1 - alpha), an inner one within it ~ n_oi ** (1 - alpha))."""
     from caps_rl.sim.scenarios import FAMILIES, RARE_FAMILIES
 
     ids = torch.as_tensor(ids).long().reshape(-1)
@@ -97,8 +101,7 @@ def cluster_diagnostics(
     buffer_rare, buffer_crit = float(rare.mean()), float(critical.double().mean())
     draws = {}
     for alpha in alphas:
-        p = sizes ** (1.0 - alpha)
-        p = p / p.sum()
+        p = _draw_probabilities(n, alpha, nested_inner)[live]
         r, c = float((p * rare_c).sum()), float((p * crit_c).sum())
         draws[f"alpha_{alpha}"] = {
             "rare_share": r,
@@ -127,6 +130,21 @@ def cluster_diagnostics(
         "nmi_critical": normalized_mutual_info(ids, critical),
         "nmi_oracle": normalized_mutual_info(ids, oracle),
     }
+
+
+def _draw_probabilities(n: Tensor, alpha: float, nested_inner: int | None) -> Tensor:
+    """Probability of drawing each cluster [k] from its size ``n`` (0 for an empty one)."""
+    w = torch.where(n > 0, n.clamp_min(1.0) ** (1.0 - alpha), torch.zeros_like(n))
+    if not nested_inner:
+        return w / w.sum()
+    pad = (-n.numel()) % nested_inner
+    inner = torch.cat([n, n.new_zeros(pad)]).reshape(-1, nested_inner)
+    outer = inner.sum(1)
+    p_outer = torch.where(outer > 0, outer.clamp_min(1.0) ** (1.0 - alpha), torch.zeros_like(outer))
+    p_outer = p_outer / p_outer.sum()
+    wi = torch.cat([w, w.new_zeros(pad)]).reshape(-1, nested_inner)
+    p = p_outer[:, None] * wi / wi.sum(1, keepdim=True).clamp_min(1e-300)
+    return p.reshape(-1)[: n.numel()]
 
 
 def headline(diag: dict) -> dict[str, float]:

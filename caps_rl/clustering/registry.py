@@ -169,6 +169,7 @@ def make_sampler(
     weighting: str = "inverse",
     unlabelled_priority: float | str = "cluster",
     effective_number_beta: float = 0.999,
+    nested_inner: int = 8,
     per_alpha: float = PER_ALPHA,
     per_beta: float = PER_BETA,
     per_eps: float = PER_EPS,
@@ -200,6 +201,7 @@ def make_sampler(
             alpha=alpha,
             beta=beta,
             weighting=weighting,
+            nested_inner=nested_inner,
             unlabelled_priority=unlabelled_priority,
             b=effective_number_beta,
         )

@@ -61,7 +61,7 @@ from torchrl.data.replay_buffers.storages import Storage
 __all__ = ["CAPSPrioritizedSampler", "UNLABELLED", "WEIGHTINGS", "MAX_CLUSTERS"]
 
 UNLABELLED = -1  # cluster id of a sample not yet clustered
-WEIGHTINGS = ("inverse", "effective_number")
+WEIGHTINGS = ("inverse", "effective_number", "nested")
 UNLABELLED_MODES = ("cluster", "max")
 MAX_CLUSTERS = 32765  # int16 codes hold cluster_id + 2 <= 32766
 _UINT8_MAX_CLUSTERS = 254  # uint8 codes hold cluster_id + 2 <= 255
@@ -193,7 +193,12 @@ class CAPSPrioritizedSampler(Sampler):
     - ``weighting="inverse"``: :math:`p_c = n_c^{-\alpha}` (alpha 1: every cluster drawn equally
       often; alpha 0: uniform over items);
     - ``weighting="effective_number"``: :math:`p_c = \left(\frac{1 - b}{1 - b^{n_c}}\right)^{\alpha}`
-      (the class-balanced "effective number" weight; alpha 1 gives the formula itself).
+      (the class-balanced "effective number" weight; alpha 1 gives the formula itself);
+    - ``weighting="nested"``: two-level ids ``c = o * nested_inner + i`` (an outer cluster ``o`` and
+      an inner one ``i`` within it, e.g. a residual VQ's two codes): an outer cluster is drawn with
+      probability :math:`\propto n_o^{1 - \alpha}`, an inner one within it
+      :math:`\propto n_{o,i}^{1 - \alpha}`, then an item uniformly; unlabelled items are one more
+      outer cluster.
 
     Unlabelled items get ``unlabelled_priority``: ``"cluster"`` (default) pools them as one more
     cluster with the same formula (so an all-unlabelled buffer is sampled uniformly), ``"max"`` gives
@@ -211,13 +216,16 @@ class CAPSPrioritizedSampler(Sampler):
         num_clusters (int): K, cluster ids live in ``[-1, K)``. Defaults to 64.
         alpha (float): priority exponent, ``>= 0``. Defaults to 1.0 (fully balanced).
         beta (float): importance-weight exponent, ``>= 0``; 0 adds no weights. Defaults to 0.0.
-        weighting (str): ``"inverse"`` or ``"effective_number"``. Defaults to ``"inverse"``.
+        weighting (str): ``"inverse"``, ``"effective_number"`` or ``"nested"``. Defaults to
+            ``"inverse"``.
         cluster_key (NestedKey): entry of the stored TensorDict holding the cluster id.
             Defaults to ``"cluster_id"``. Data without it is stored as unlabelled.
         unlabelled_priority (str or float): see above. Defaults to ``"cluster"``.
 
     Keyword Args:
         b (float): the effective-number base, in (0, 1). Defaults to 0.999.
+        nested_inner (int): inner clusters per outer one (``weighting="nested"``); must divide
+            ``num_clusters``. Defaults to 8.
         prefetch (int): batches drawn in one go and handed out one per ``sample`` call, dropped
             when the data, the clusters, a setting, the batch size or the generator change
             (``rb.set_rng``). 1 draws at every call. Defaults to 16. A generator re-seeded in
@@ -253,12 +261,19 @@ class CAPSPrioritizedSampler(Sampler):
         *,
         b: float = 0.999,
         prefetch: int = _PREFETCH,
+        nested_inner: int = 8,
     ) -> None:
         self._capacity = _check_int("max_capacity", max_capacity, low=1, high=2**31 - 1)
         self._k = _check_int("num_clusters", num_clusters, low=1, high=MAX_CLUSTERS)
         if weighting not in WEIGHTINGS:
             raise ValueError(f"weighting must be one of {WEIGHTINGS}, got weighting={weighting!r}")
         self._weighting = weighting
+        self._inner = _check_int("nested_inner", nested_inner, low=1, high=MAX_CLUSTERS)
+        if weighting == "nested" and self._k % self._inner:
+            raise ValueError(
+                f"nested_inner={nested_inner} must divide num_clusters={num_clusters} "
+                "(ids are outer * nested_inner + inner)"
+            )
         self._b = _check_number("b", b, low=0.0, high=1.0)
         if not 0.0 < self._b < 1.0:
             raise ValueError(f"b must be in the open interval (0, 1), got b={b}")
@@ -776,6 +791,16 @@ class CAPSPrioritizedSampler(Sampler):
         safe = np.maximum(nf, 1.0)
         if self._weighting == "inverse":
             prio = np.power(safe, -self._alpha)
+        elif self._weighting == "nested":
+            inner = nf[1:].reshape(-1, self._inner)  # [outer, inner] counts
+            outer = np.concatenate([nf[:1], inner.sum(1)])  # unlabelled: one more outer cluster
+            p_outer = np.where(outer > 0, np.power(np.maximum(outer, 1.0), 1.0 - self._alpha), 0.0)
+            p_outer = p_outer / max(p_outer.sum(), 1e-300)
+            w = np.where(inner > 0, np.power(np.maximum(inner, 1.0), 1.0 - self._alpha), 0.0)
+            p_inner = w / np.maximum(w.sum(1, keepdims=True), 1e-300)
+            prio = np.empty_like(nf)
+            prio[0] = p_outer[0] / safe[0]
+            prio[1:] = (p_outer[1:, None] * p_inner / np.maximum(inner, 1.0)).reshape(-1)
         else:
             prio = np.power((1.0 - self._b) / -np.expm1(safe * math.log(self._b)), self._alpha)
         prio = np.where(live, prio, 0.0)
@@ -1018,6 +1043,8 @@ class CAPSPrioritizedSampler(Sampler):
             "needs_rebuild": self._needs_rebuild,
             "ndim": self._ndim,
             "shape": list(self._shape) if self._shape is not None else None,
+            # only when used: the states of the other weightings stay as they were
+            **({"nested_inner": self._inner} if self._weighting == "nested" else {}),
         }
 
     def _arrays(self) -> dict[str, np.ndarray]:
@@ -1051,6 +1078,7 @@ class CAPSPrioritizedSampler(Sampler):
         self._alpha = float(config["alpha"])
         self._beta = float(config["beta"])
         self._weighting = config["weighting"]
+        self._inner = int(config.get("nested_inner", self._inner))
         self._b = float(config["b"])
         self._unlabelled = self._check_unlabelled(config["unlabelled_priority"])
         self._ndim = int(config.get("ndim", 1))

@@ -216,7 +216,8 @@ def fit_design(
     else:
         raise ValueError(f"variant={variant!r}: sampler {name} has no stage I design to score")
     fit["fit_s"] = time.perf_counter() - t0
-    return {**fit, **cluster_diagnostics(ids, family, critical, k)}
+    nested = cfg.sampler.nested_inner if cfg.sampler.weighting == "nested" else None
+    return {**fit, **cluster_diagnostics(ids, family, critical, k, nested_inner=nested)}
 
 
 # the figures of results/clusters/summary.json, means over the seeds (buffers) of each design

@@ -176,6 +176,9 @@ def train_offline_cell(cfg: TrainConfig, print_fn=print) -> dict:
                     stored_column(rb, ("meta", "family")),
                     stored_column(rb, ("meta", "critical")),
                     cfg.sampler.num_clusters,
+                    nested_inner=cfg.sampler.nested_inner
+                    if cfg.sampler.weighting == "nested"
+                    else None,
                 )
             )
         tick = time.perf_counter()

@@ -21,10 +21,11 @@ from torch import Tensor, nn
 from caps_rl.models.decoder import DecoderConfig, TNTDecoder, TNTOutput
 from caps_rl.models.encoder import EncoderConfig, VectorNetEncoder
 from caps_rl.models.fsq import FiniteScalarQuantizer, FSQConfig
+from caps_rl.models.rvq import ResidualQuantizer, RVQConfig
 from caps_rl.models.vq import VectorQuantizer, VQConfig, code_usage
 
 # The stage I quantisers: the VQ-VAE codebook of the paper, or finite scalar quantisation (FSQ).
-QUANTIZERS = ("vq", "fsq")
+QUANTIZERS = ("vq", "fsq", "rvq")  # rvq: the two-level codebook (outer x inner codes)
 
 # Scene keys a past-only planner reads (everything else in a sample is label, hindsight or meta).
 PLANNER_IN_KEYS = (
@@ -97,8 +98,11 @@ class Stage1Config:
     decoder: DecoderConfig = field(default_factory=DecoderConfig)
     vq: VQConfig = field(default_factory=VQConfig)
     vq_weight: float = 1.0  # weight of the quantiser's loss (VQ or FSQ) in stage I's total
-    quantizer: str = "vq"  # vq | fsq
+    quantizer: str = "vq"  # vq | fsq | rvq
     fsq: FSQConfig = field(default_factory=FSQConfig)
+    rvq: RVQConfig = field(
+        default_factory=RVQConfig
+    )  # quantizer=rvq: codes per level (vq settings)
     future: str = "hindsight"  # the ego future encoded and reconstructed: hindsight | expert
     # conditional VQ: the decoder also gets a past-only context token (stop-gradient; its own
     # past-only encoder learns it by predicting the future alone), so the code is free to carry
@@ -116,6 +120,7 @@ class Stage1Config:
         _check_type("Stage1Config.decoder", self.decoder, DecoderConfig)
         _check_type("Stage1Config.vq", self.vq, VQConfig)
         _check_type("Stage1Config.fsq", self.fsq, FSQConfig)
+        _check_type("Stage1Config.rvq", self.rvq, RVQConfig)
         if self.quantizer not in QUANTIZERS:
             raise ValueError(
                 f"Stage1Config.quantizer must be one of {list(QUANTIZERS)}, got {self.quantizer!r}"
@@ -129,6 +134,8 @@ class Stage1Config:
     @property
     def n_codes(self) -> int:
         """Codes of the configured quantiser (the number of clusters it labels)."""
+        if self.quantizer == "rvq":
+            return self.rvq.n_codes
         return self.fsq.n_codes if self.quantizer == "fsq" else self.vq.n_codes
 
     def to_dict(self) -> dict:
@@ -143,6 +150,7 @@ class Stage1Config:
             "decoder": (DecoderConfig, "Stage1Config.decoder"),
             "vq": (VQConfig, "Stage1Config.vq"),
             "fsq": (FSQConfig, "Stage1Config.fsq"),
+            "rvq": (RVQConfig, "Stage1Config.rvq"),
         }
         for key, (kind, name) in parts.items():
             if key in data:
@@ -208,6 +216,8 @@ def make_quantizer(cfg: Stage1Config) -> VectorQuantizer | FiniteScalarQuantizer
     """The quantiser of a stage I config on its ego token (``d_model``)."""
     if cfg.quantizer == "fsq":
         return FiniteScalarQuantizer(cfg.encoder.d_model, cfg.fsq)
+    if cfg.quantizer == "rvq":
+        return ResidualQuantizer(cfg.encoder.d_model, cfg.vq, cfg.rvq)
     return VectorQuantizer(cfg.encoder.d_model, cfg.vq)
 
 

@@ -403,6 +403,7 @@ def train_offline(cfg: Any) -> dict:
             alpha=sc.alpha,
             beta=sc.beta,
             weighting=sc.weighting,
+            nested_inner=sc.nested_inner,
             unlabelled_priority=sc.unlabelled_priority,
             effective_number_beta=sc.effective_number_beta,
             per_alpha=sc.per_alpha,

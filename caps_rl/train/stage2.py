@@ -153,6 +153,7 @@ def stage1_config_from_dict(d: dict):
     from caps_rl.models.encoder import EncoderConfig
     from caps_rl.models.fsq import FSQConfig
     from caps_rl.models.planner import Stage1Config
+    from caps_rl.models.rvq import RVQConfig
     from caps_rl.models.vq import VQConfig
 
     dec = dict(d["decoder"])
@@ -166,6 +167,7 @@ def stage1_config_from_dict(d: dict):
         vq_weight=d.get("vq_weight", 1.0),
         quantizer=d.get("quantizer", "vq"),
         fsq=FSQConfig(**d["fsq"]) if d.get("fsq") is not None else FSQConfig(),
+        rvq=RVQConfig(**d["rvq"]) if d.get("rvq") is not None else RVQConfig(),
         future=d.get("future", "hindsight"),  # saved before the designs existed: the paper's
         conditional=d.get("conditional", False),
     )

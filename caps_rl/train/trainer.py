@@ -231,9 +231,10 @@ def _frozen_models(old: Any, new: Any) -> tuple[Any, Any]:
     old, new = {**added, **old}, dict(new)
     if isinstance(old.get("vq"), Mapping):
         old["vq"] = {"restart": "recent", "dead_after_samples": 0, **old["vq"]}
-    if old["quantizer"] != "fsq" or new["quantizer"] != "fsq":
-        old.pop("fsq", None)
-        new.pop("fsq", None)
+    for name in ("fsq", "rvq"):  # a quantiser's settings count only when both runs use it
+        if old["quantizer"] != name or new["quantizer"] != name:
+            old.pop(name, None)
+            new.pop(name, None)
     return old, new
 
 
@@ -386,6 +387,7 @@ def _make_strategy(cfg: TrainConfig):
         alpha=s.alpha,
         beta=s.beta,
         weighting=s.weighting,
+        nested_inner=s.nested_inner,
         unlabelled_priority=s.unlabelled_priority,
         per_alpha=s.per_alpha,
         per_beta=s.per_beta,
@@ -1017,7 +1019,11 @@ class ContinualTrainer:
             from caps_rl.clustering.diagnostics import cluster_diagnostics, headline
 
             critical = stored_column(self.rb, ("meta", "critical"))
-            diagnostics = headline(cluster_diagnostics(ids, families, critical, k))
+            s = self.cfg.sampler
+            nested = s.nested_inner if s.weighting == "nested" else None
+            diagnostics = headline(
+                cluster_diagnostics(ids, families, critical, k, nested_inner=nested)
+            )
             scalars.update({f"clusters/{name}": v for name, v in diagnostics.items()})
         return {
             "scalars": scalars,

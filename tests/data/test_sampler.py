@@ -677,3 +677,34 @@ def test_rebuild_paths_agree(monkeypatch):
         runs.append((sampler._seg_end.copy(), sampler._perm.copy()))
     np.testing.assert_array_equal(runs[0][0], runs[1][0])
     np.testing.assert_array_equal(runs[0][1], runs[1][1])
+
+
+def test_nested_weighting_draws_outer_then_inner_by_rarity():
+    """weighting=nested, ids o * 2 + i over 2 x 2 clusters of 600 / 200 / 150 / 50 items: at
+    alpha 1 every outer and every inner within it is drawn equally often (1/4 each); at alpha 0.5
+    P(o) ~ n_o ** 0.5 and P(i | o) ~ n_oi ** 0.5."""
+    import numpy as np
+    from tensordict import TensorDict
+    from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+
+    from caps_rl.data.sampler import CAPSPrioritizedSampler
+
+    ids = torch.tensor([0] * 600 + [1] * 200 + [2] * 150 + [3] * 50, dtype=torch.int16)
+    s = CAPSPrioritizedSampler(1000, num_clusters=4, alpha=1.0, weighting="nested", nested_inner=2)
+    rb = TensorDictReplayBuffer(storage=LazyTensorStorage(1000), sampler=s, batch_size=4000)
+    rb.extend(TensorDict({"cluster_id": ids}, [1000]))
+    rb.set_rng(torch.Generator().manual_seed(0))
+
+    def shares():
+        got = torch.cat([rb.sample()["cluster_id"].long() for _ in range(25)])
+        return (torch.bincount(got, minlength=4).double() / got.numel()).numpy()
+
+    np.testing.assert_allclose(shares(), [0.25] * 4, atol=0.01)
+    s.alpha = 0.5
+    po = np.sqrt([800, 200]) / np.sqrt([800, 200]).sum()
+    in0, in1 = np.sqrt([600, 200]), np.sqrt([150, 50])
+    want = np.concatenate([po[0] * in0 / in0.sum(), po[1] * in1 / in1.sum()])
+    np.testing.assert_allclose(shares(), want, atol=0.01)
+    assert s.state_dict()["nested_inner"] == 2
+    with pytest.raises(ValueError, match="nested_inner=3 must divide"):
+        CAPSPrioritizedSampler(10, num_clusters=4, weighting="nested", nested_inner=3)

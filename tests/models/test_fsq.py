@@ -175,7 +175,7 @@ def test_stage1_config_round_trip_and_old_configs_load_as_vq(tmp_path):
     assert Stage1Config.from_dict(copy.deepcopy(old)).quantizer == "vq"
     assert stage1_config_from_dict(old) == tiny_stage1_config()
     with pytest.raises(ValueError, match="quantizer"):
-        Stage1Config(quantizer="rvq")
+        Stage1Config(quantizer="pq")
     # a stage I file (the trainer's stage1.pt) loads with its quantiser and the same ids
     model = Stage1Model(cfg)
     scenes = synthetic_scenes(12, seed=5)

@@ -199,3 +199,29 @@ def test_worst_restart_goes_where_the_codebook_covers_the_data_worst():
         dist = torch.cdist(vq.codebook[:4], mix.centres[modes]).amin(1)
         on_uncovered[restart] = int((dist < 0.5).sum())
     assert on_uncovered["worst"] == 4 and on_uncovered["recent"] < 4, on_uncovered
+
+
+def test_residual_quantizer_two_levels():
+    """rvq: id = outer * inner + inner id; the inner code quantises what the outer one leaves;
+    code_vectors adds the two codes; a trained pair separates 64 modes better than 8 codes."""
+    from caps_rl.models.rvq import ResidualQuantizer, RVQConfig
+
+    mix = Mixture(seed=5)
+    rvq = ResidualQuantizer(DIM, VQConfig(dead_after=50), RVQConfig(outer=8, inner=8))
+    assert rvq.n_codes == 64
+    rvq.train()
+    for _ in range(150):
+        out = rvq(mix.sample(256))
+    assert out.codes.max() < 64 and torch.isfinite(out.loss)
+    z = mix.sample(2048)
+    ids = rvq.assign(z)
+    outer = rvq.outer.assign(z)
+    assert torch.equal(ids // 8, outer)
+    assert torch.equal(ids % 8, rvq.inner.assign(z - rvq.outer.codebook[outer]))
+    assert torch.equal(
+        rvq.code_vectors(ids), rvq.outer.codebook[outer] + rvq.inner.codebook[ids % 8]
+    )
+    err = (z - rvq.code_vectors(ids)).pow(2).sum(-1).mean()
+    err_outer = (z - rvq.outer.codebook[outer]).pow(2).sum(-1).mean()
+    assert err < 0.85 * err_outer  # the inner level refines what the outer one leaves
+    assert code_usage(ids, 64)[1] >= 32 and rvq.live_codes >= 32
