@@ -343,7 +343,8 @@ def to_config(cfg: Any) -> TrainConfig:
         except ValueError as exc:  # a model dataclass' __post_init__
             msg = str(exc)
             m = re.match(
-                r"(EncoderConfig|DecoderConfig|VQConfig|FSQConfig|NoiseParams)\.(\w+)", msg
+                r"(EncoderConfig|DecoderConfig|VQConfig|FSQConfig|RVQConfig|NoiseParams)\.(\w+)",
+                msg,
             )
             if m is not None:
                 part = {
