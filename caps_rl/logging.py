@@ -22,7 +22,7 @@ from typing import Any
 
 import numpy as np
 
-GROUPS = ("collect", "stage1", "stage2", "sampler", "eval")
+GROUPS = ("collect", "stage1", "stage2", "sampler", "clusters", "eval")  # clusters: diagnostics
 STEP_KEY = "round"
 IMAGE_INCHES = 2.4  # [in] side of one bird's-eye panel
 IMAGE_DPI = 64

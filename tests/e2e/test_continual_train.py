@@ -88,6 +88,8 @@ def test_tiny_run_prints_summary_and_logs_wandb_offline(tmp_path):
     assert "caps-rl continual run" in out and "clusters used" in out and "W&B run (offline)" in out
     summary = json.loads((run_dir / "summary.json").read_text())
     assert summary["rounds"] == 2 and summary["samples_written"] > 0
+    assert "clusters of the final buffer: perplexity" in out
+    assert summary["history"][-1]["clusters"]["codes_used"] >= 1
     assert [h["round"] for h in summary["history"]] == [0, 1]
     assert all(h.get("eval_ds") is not None for h in summary["history"])
     assert summary["wandb_mode"] == "offline" and summary["wandb_run_path"] in out
@@ -123,6 +125,10 @@ def test_tiny_run_prints_summary_and_logs_wandb_offline(tmp_path):
         "sampler/clusters",
         "sampler/effective_sample_size",
         "sampler/live_clusters",
+        "clusters/buffer_perplexity",  # the whole buffer's, after the round's re-clustering
+        "clusters/codes_used",
+        "clusters/alpha_1.0/critical_lift",
+        "clusters/nmi_oracle",
         "eval/ds",
         "eval/sr",
         "eval/rc",
