@@ -23,6 +23,14 @@ import time
 
 RESULT_PREFIX = "BENCH_TRAIN_RESULT "
 WARMUP_STEPS = 3  # untimed steps first: lazy inits, allocator warm-up
+# model keys added after some base commits, with the value every run had before: (group, key, value)
+ADDED_KEYS = (
+    ("", "stage1_future", "hindsight"),
+    ("", "conditional", False),
+    ("", "rvq", None),  # None: any value (used only with quantizer=rvq, which such a tree refuses)
+    ("vq", "restart", "recent"),
+    ("vq", "dead_after_samples", 0),
+)
 
 
 def _configs(spec: dict):
@@ -30,6 +38,7 @@ def _configs(spec: dict):
 
     from caps_rl.config import ModelConfig, to_config
     from caps_rl.models.planner import PlannerConfig, Stage1Config
+    from caps_rl.models.vq import VQConfig
 
     model = dict(spec["model"])
     known = {f.name for f in fields(ModelConfig)}
@@ -37,15 +46,33 @@ def _configs(spec: dict):
         if model.pop("quantizer", "vq") != "vq":
             raise ValueError("model.quantizer=fsq: the tree measured here has no FSQ quantiser")
         model.pop("fsq", None)
+    # keys added later: a tree from before them ran as their defaults; anything else it cannot run
+    vq_known = {f.name for f in fields(VQConfig)}
+    model["vq"] = dict(model.get("vq", {}))
+    for where, key, default in ADDED_KEYS:
+        table, names = (model["vq"], vq_known) if where == "vq" else (model, known)
+        if key in table and key not in names:
+            value = table.pop(key)
+            if default is not None and value != default:
+                raise ValueError(
+                    f"model.{where + '.' if where else ''}{key}={value!r}: the tree measured here "
+                    "does not have it"
+                )
     m = to_config({"model": model}).model
     planner = PlannerConfig(encoder=replace(m.encoder, use_future=False), decoder=m.decoder)
     quantizer = {"quantizer": m.quantizer, "fsq": m.fsq} if "quantizer" in known else {}
+    designs = (
+        {"future": m.stage1_future, "conditional": m.conditional, "rvq": m.rvq}
+        if "stage1_future" in known
+        else {}
+    )
     stage1 = Stage1Config(
         encoder=replace(m.encoder, use_future=True),
         decoder=m.decoder,
         vq=m.vq,
         vq_weight=1.0,
         **quantizer,
+        **designs,
     )
     return planner, stage1
 

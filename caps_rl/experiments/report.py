@@ -392,6 +392,72 @@ def quantizer_table(val_summary: Mapping, cells: Iterable[Mapping]) -> str:
     return _table(head, rows)
 
 
+CLUSTERS_SUMMARY = Path("clusters") / "summary.json"  # results/clusters/summary.json
+
+
+def load_designs(results_dir: str | Path) -> dict:
+    """The offline scores of the stage I designs (`scripts/buffer_composition.py summary=`), {}."""
+    path = Path(results_dir) / CLUSTERS_SUMMARY
+    return json.loads(path.read_text()) if path.is_file() else {}
+
+
+def _source_words(designs: Mapping) -> str:
+    src = designs.get("source", {})
+    if not src:
+        return "finished buffers"
+    return (
+        f"{src['buffers']} disjoint buffers of {src['episodes_per_buffer']} episodes of the "
+        f"`{src['dataset']}` dataset (buffer b fitted with seed b; preset `{src['preset']}`)"
+    )
+
+
+def designs_table(designs: Mapping, val_summary: Mapping, cells: Iterable[Mapping]) -> str:
+    """Each stage I design: what its clusters give CAPS to act on (offline, means over the
+    buffers) and, where it has val cells, its SR with the paired differences to today's caps and
+    to uniform (the same training seeds and scenarios)."""
+    s = val_summary["samplers"]
+    groups = _by_variant(cells, "val")
+    rows = []
+    for name, d in designs.get("designs", {}).items():
+        mark = " (chosen)" if name == designs.get("chosen") else ""
+        vs_caps = (
+            _paired(groups[name], groups["caps"], "val", "sr")
+            if name in groups and "caps" in groups and name != "caps"
+            else None
+        )
+        rows.append(
+            [
+                f"{name}{mark}",
+                "yes" if d["privileged"] else "no",
+                f"{d['codes_used']:.1f}",
+                f"{d['buffer_perplexity']:.1f}",
+                f"{d['critical_lift_alpha1']:.2f}x",
+                f"{d['rare_lift_alpha1']:.2f}x",
+                f"{100 * d['rare_in_rare_majority']:.1f}",
+                f"{d['nmi_oracle']:.3f}",
+                _seeds(s.get(name)),
+                _fmt(s.get(name) and s[name]["sr"]),
+                _fmt(vs_caps),
+                _fmt(s.get(name) and s[name].get("sr_vs_uniform")),
+            ]
+        )
+    head = [
+        "design",
+        "privileged",
+        "codes used",
+        "perplexity",
+        "critical lift, alpha 1",
+        "rare lift, alpha 1",
+        "rare in rare-majority %",
+        "NMI oracle",
+        "val seeds",
+        "val SR %",
+        "SR - caps (paired)",
+        "SR - uniform (paired)",
+    ]
+    return _table(head, rows)
+
+
 def load_composition(results_dir: str | Path, preset: str) -> dict[str, dict]:
     """`scripts/buffer_composition.py` rows under results/<preset>/composition/, by run name."""
     folder = Path(results_dir) / preset / COMPOSITION_DIR
@@ -613,6 +679,7 @@ def write_report(results_dir: str | Path, preset: str, docs: str | Path) -> dict
     plot_family_sr(bench, fam_png)
     sizing = load_sizing_curves(results_dir)
     plot_learning_curve(cells, curve_png, sizing)
+    designs = load_designs(results_dir)
     commits = sorted({c.get("commit") or "unknown" for c in cells})
     budget = next((c["config"] for c in cells if c.get("config")), None)
     lines = [
@@ -658,6 +725,25 @@ def write_report(results_dir: str | Path, preset: str, docs: str | Path) -> dict
         "",
         settings_table(val),
         "",
+        *(
+            [
+                "## Stage I designs: what the clusters give CAPS, offline and on val",
+                "",
+                "Offline: a fresh stage I of each design fitted as its grid cell would fit it, on "
+                + _source_words(designs)
+                + " (`results/clusters/summary.json`, written by `scripts/buffer_composition.py "
+                "data=... summary=...`): the critical-frame and rare-family share of CAPS's draws "
+                "at alpha 1 over the buffer's own share, the share of rare-family samples in "
+                "clusters where rare families are the majority, the NMI of the cluster id with the "
+                "oracle id. On val: the design's cells at this preset, paired with today's caps "
+                "and with uniform.",
+                "",
+                designs_table(designs, val, cells),
+                "",
+            ]
+            if designs
+            else []
+        ),
         "## Perception: privileged against noisy detections (bench220)",
         "",
         "Each row trained and evaluated under the same perception (`perception=noisy`: "
