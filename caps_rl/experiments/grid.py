@@ -192,6 +192,21 @@ def cell_overrides(grid: GridConfig, variant: str, seed: int) -> list[str]:
     ]
 
 
+def machine() -> dict:
+    """The CPU a cell ran on: results are bit for bit on one machine, not across CPUs."""
+    import os
+    import platform
+
+    cpu = platform.processor() or platform.machine()
+    try:
+        with open("/proc/cpuinfo") as f:
+            names = [line.split(":", 1)[1].strip() for line in f if line.startswith("model name")]
+        cpu = names[0] if names else cpu
+    except OSError:
+        pass
+    return {"cpu": cpu, "cores": os.cpu_count()}
+
+
 def git_commit() -> dict:
     """The commit the cell ran at, and whether the tree had uncommitted changes."""
 
@@ -291,6 +306,7 @@ def run_cell(grid: GridConfig, variant: str, seed: int, print_fn=print) -> dict:
             "perception": grid.perception,
         },
         **git_commit(),
+        "machine": machine(),
     }
     if variant == EXPERT:
         run_dir = Path(grid.runs_dir) / grid.preset / cell_name(variant, seed, grid.perception)

@@ -69,6 +69,7 @@ def test_offline_cells_run_cache_and_resume(tmp_path, dataset):
     samples = caps["dataset"]["samples"]
     assert caps["dataset"]["episodes"] == 4 and samples > 0
     assert caps["config"]["offline"]["dataset"] == str(dataset)
+    assert caps["machine"]["cpu"] and caps["machine"]["cores"] >= 1  # floats hold on one CPU
     (rec,) = caps["history"]
     assert rec["buffer"] == samples and rec["stage2_draws"] == 4 * 8
     assert rec["clusters"]["codes_used"] >= 1 and 0 <= rec["draw_rare_share"] <= 1
