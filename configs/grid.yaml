@@ -61,6 +61,8 @@ variants:
   caps_cvq_expert: [sampler.name=caps, sampler.alpha=0.5, model.conditional=true, model.stage1_future=expert]
   caps_rvq: [sampler.name=caps, sampler.alpha=0.5, model.quantizer=rvq, sampler.weighting=nested]
   caps_rvq_restart: [sampler.name=caps, sampler.alpha=0.5, model.quantizer=rvq, sampler.weighting=nested, model.vq.restart=worst, model.vq.dead_after_samples=4800]
+  caps_expert_rvq: [sampler.name=caps, sampler.alpha=0.5, model.stage1_future=expert, model.quantizer=rvq, sampler.weighting=nested]
+  caps_expert_rvq_restart: [sampler.name=caps, sampler.alpha=0.5, model.stage1_future=expert, model.quantizer=rvq, sampler.weighting=nested, model.vq.restart=worst, model.vq.dead_after_samples=4800]
   caps_cvq_expert_rvq_restart: [sampler.name=caps, sampler.alpha=0.5, model.conditional=true, model.stage1_future=expert, model.quantizer=rvq, sampler.weighting=nested, model.vq.restart=worst, model.vq.dead_after_samples=4800]
   caps_cvq_expert_restart: [sampler.name=caps, sampler.alpha=0.5, model.conditional=true, model.stage1_future=expert, model.vq.restart=worst, model.vq.dead_after_samples=4800]
   caps_oracle_alpha1: [sampler.name=caps_oracle, sampler.alpha=1.0]
