@@ -352,6 +352,8 @@ def build_dataset(
                 f"{sim['sha256']}): continue it from a worktree at that commit, or overwrite=true"
             )
         shards = _shards(manifest)
+        for shard in shards:  # every finished shard is readable before anything is written
+            _shard_samples(out, shard, shard.stop)
         resumed = True
     elif out.exists() and overwrite:
         shutil.rmtree(out)
@@ -365,12 +367,13 @@ def build_dataset(
         "config": config or {},
         "shards": [vars(s) for s in shards],
     }
-    _write_manifest(out, manifest)
+    if not resumed:
+        _write_manifest(out, manifest)
     for stale in (out / SHARDS).iterdir():  # a shard whose save was cut off: not in the manifest
         if stale.name not in {s.name for s in shards}:
             shutil.rmtree(stale, ignore_errors=True)
     total = sum(s.samples for s in shards)
-    starts = range(len(shards) * shard_episodes, len(specs), shard_episodes)
+    starts = range(shards[-1].stop if shards else 0, len(specs), shard_episodes)
     t_run = time.perf_counter()
     new_samples = new_episodes = 0
     if len(starts):

@@ -155,6 +155,7 @@ class Case:
 
 
 PLANNER = "planner.pt"
+SHARD = "shards/00000"  # the first shard of a dataset directory (scripts/collect.py)
 CASES = [
     Case("evaluate", "nothing_here.pt", None, "no such file"),
     Case("evaluate", "a_folder", make_dir, "is a directory, not a file"),
@@ -185,21 +186,25 @@ CASES = [
     Case("continual", f"{CKPT}/writer/metadata.json", truncate, "invalid JSON"),
     Case("continual", f"{CKPT}/sampler/perm.npy", remove, "a file it needs is missing"),
     Case("continual", f"{CKPT}/sampler/codes.npy", truncate, "cannot be restored"),
-    Case("train_offline", "no_such_dir", None, "is not a buffer directory"),
-    Case("train_offline", "manifest.json", None, "is not a buffer directory"),
-    Case("train_offline", "manifest.json", empty, "empty file (0 bytes)"),
-    Case("train_offline", "manifest.json", truncate, "invalid JSON"),
-    Case("train_offline", "rb/storage/meta.json", remove, "no such file"),
-    Case("train_offline", "rb/storage/map.memmap", truncate, "truncated"),
-    Case("train_offline", "rb/storage/route.memmap", remove, "the entry 'route' is missing"),
-    Case("train_offline", "rb/writer/metadata.json", remove, "no such file"),
-    Case("train_offline", "rb/storage", pickled_storage_entry, "refused: it holds pickled"),
-    Case("collect", "manifest.json", truncate, "invalid JSON"),
-    Case("collect", "rb/storage/map.memmap", truncate, "truncated"),
-    Case("collect", "rb/storage/route.memmap", remove, "the entry 'route' is missing"),
-    Case("collect", "rb/writer/metadata.json", truncate, "invalid JSON"),
-    Case("collect", "rb/storage", pickled_storage_entry, "refused: it holds pickled"),
-    Case("collect", "rb/prefetch.pkl", malicious_prefetch, "", ok=True),
+    Case("train_offline", "no_such_dir", None, "is not a dataset directory"),
+    Case("train_offline", "dataset.json", None, "is not a dataset directory"),
+    Case("train_offline", "dataset.json", empty, "empty file (0 bytes)"),
+    Case("train_offline", "dataset.json", truncate, "invalid JSON"),
+    Case("train_offline", f"{SHARD}/manifest.json", truncate, "invalid JSON"),
+    Case("train_offline", f"{SHARD}/rb/storage/meta.json", remove, "no such file"),
+    Case("train_offline", f"{SHARD}/rb/storage/map.memmap", truncate, "truncated"),
+    Case(
+        "train_offline", f"{SHARD}/rb/storage/route.memmap", remove, "the entry 'route' is missing"
+    ),
+    Case(
+        "train_offline", f"{SHARD}/rb/storage", pickled_storage_entry, "refused: it holds pickled"
+    ),
+    Case("collect", "dataset.json", truncate, "invalid JSON"),
+    Case("collect", f"{SHARD}/manifest.json", truncate, "invalid JSON"),
+    Case("collect", f"{SHARD}/rb/storage/map.memmap", truncate, "truncated"),
+    Case("collect", f"{SHARD}/rb/storage/route.memmap", remove, "the entry 'route' is missing"),
+    Case("collect", f"{SHARD}/rb/storage", pickled_storage_entry, "refused: it holds pickled"),
+    Case("collect", f"{SHARD}/rb/prefetch.pkl", malicious_prefetch, "", ok=True),
 ]
 SCRIPT = {
     "evaluate": "evaluate.py",
