@@ -584,27 +584,23 @@ def stage1_config(m: ModelConfig, variant: str = "caps", n_codes: int | None = N
 
 
 def check_codes(m: ModelConfig, num_clusters: int, why: str) -> None:
-    """The stage I quantiser labels ``num_clusters`` clusters: ``model.vq.n_codes`` (vq) or
-    ``prod(model.fsq.levels)`` (fsq) must equal it; ConfigError naming that key otherwise."""
-    if m.quantizer == "rvq":
-        if m.rvq.n_codes != num_clusters:
-            raise ConfigError(
-                "model.rvq",
-                f"outer {m.rvq.outer} x inner {m.rvq.inner} = {m.rvq.n_codes} codes must equal "
-                f"sampler.num_clusters={num_clusters} {why}",
-            )
-    elif m.quantizer == "fsq":
-        if m.fsq.n_codes != num_clusters:
-            raise ConfigError(
-                "model.fsq.levels",
-                f"{list(m.fsq.levels)} give {m.fsq.n_codes} codes; their product must equal "
-                f"sampler.num_clusters={num_clusters} {why}",
-            )
-    elif m.vq.n_codes != num_clusters:
-        raise ConfigError(
-            "model.vq.n_codes",
-            f"{m.vq.n_codes} must equal sampler.num_clusters={num_clusters} {why}",
-        )
+    """The stage I quantiser labels ``num_clusters`` clusters: ``model.vq.n_codes`` (vq),
+    ``prod(model.fsq.levels)`` (fsq) or outer x inner (rvq) must equal it; ConfigError naming that
+    key otherwise."""
+    have, key, what = {
+        "rvq": (
+            m.rvq.n_codes,
+            "model.rvq",
+            f"outer {m.rvq.outer} x inner {m.rvq.inner} = {m.rvq.n_codes} codes must equal",
+        ),
+        "fsq": (
+            m.fsq.n_codes,
+            "model.fsq.levels",
+            f"{list(m.fsq.levels)} give {m.fsq.n_codes} codes; their product must equal",
+        ),
+    }.get(m.quantizer, (m.vq.n_codes, "model.vq.n_codes", f"{m.vq.n_codes} must equal"))
+    if have != num_clusters:
+        raise ConfigError(key, f"{what} sampler.num_clusters={num_clusters} {why}")
 
 
 def latest_checkpoint(run_dir: str) -> str | None:

@@ -6,41 +6,29 @@ from __future__ import annotations
 
 import json
 import subprocess
-import sys
 from pathlib import Path
 
 import pytest
 import torch
+from test_grid import _bench as grid_bench
 
 from caps_rl.config import ConfigError
 from caps_rl.experiments.grid import compose_train_config
 from caps_rl.train.offline import CollectRunConfig, collect_dataset
 
-ROOT = Path(__file__).resolve().parents[2]
-SCRIPT = ROOT / "scripts" / "benchmark.py"
-
 pytestmark = pytest.mark.slow
 
 
 def _bench(tmp_path: Path, data: Path, *args: str) -> subprocess.CompletedProcess:
-    return subprocess.run(
-        [
-            sys.executable,
-            str(SCRIPT),
-            "preset=offline_smoke",
-            f"overrides=[offline.dataset={data}]",
-            "final_suites=[val]",
-            "final_limit=2",
-            "eval_workers=0",
-            *args,
-            f"results_dir={tmp_path / 'results'}",
-            f"runs_dir={tmp_path / 'runs'}",
-            f"docs={tmp_path / 'docs' / 'results.md'}",
-        ],
-        capture_output=True,
-        text=True,
-        timeout=1200,
-        cwd=tmp_path,
+    """scripts/benchmark.py on the offline smoke preset (test_grid's runner), on ``data``."""
+    return grid_bench(
+        tmp_path,
+        "preset=offline_smoke",
+        f"overrides=[offline.dataset={data}]",
+        "final_suites=[val]",
+        "final_limit=2",
+        "eval_workers=0",
+        *args,
     )
 
 
