@@ -195,8 +195,21 @@ def _info(manifest, used, n, families, critical, rare_families) -> dict:
     }
 
 
+def _family_counts(samples: TensorDictBase) -> dict[str, list[int]]:
+    """family -> [episodes, samples] of a set of samples (``meta.family``, ``meta.episode``)."""
+    from caps_rl.sim.scenarios import FAMILIES
+
+    fam, ep = samples["meta", "family"].long(), samples["meta", "episode"].long()
+    out = {}
+    for i, f in enumerate(FAMILIES):
+        rows = fam == i
+        if bool(rows.any()):
+            out[f] = [int(torch.unique(ep[rows]).numel()), int(rows.sum())]
+    return out
+
+
 def _info_from_samples(path, manifest, used, n) -> dict:
-    from caps_rl.sim.scenarios import FAMILIES, RARE_FAMILIES
+    from caps_rl.sim.scenarios import RARE_FAMILIES
 
     families: dict[str, list[int]] = {}
     critical = 0
@@ -204,14 +217,11 @@ def _info_from_samples(path, manifest, used, n) -> dict:
         td = _shard_samples(
             path, s, n, keys=[("meta", "episode"), ("meta", "family"), ("meta", "critical")]
         )
-        ep, fam = td["meta", "episode"].long(), td["meta", "family"].long()
         critical += int(td["meta", "critical"].sum())
-        for i, f in enumerate(FAMILIES):
-            rows = fam == i
-            if bool(rows.any()):
-                families.setdefault(f, [0, 0])
-                families[f][0] += int(torch.unique(ep[rows]).numel())
-                families[f][1] += int(rows.sum())
+        for f, (e, k) in _family_counts(td).items():  # episodes do not span shards
+            families.setdefault(f, [0, 0])
+            families[f][0] += e
+            families[f][1] += k
     return _info(manifest, used, n, families, critical, RARE_FAMILIES)
 
 
@@ -262,15 +272,7 @@ def load_dataset(
     info = dataset_info(path, episodes)
     manifest = read_dataset(path)
     n = info["episodes_planned"]
-    rb = make_buffer(
-        max(info["samples"], 1), sampler=sampler, batch_size=batch_size, scratch_dir=scratch_dir
-    )
-    for shard in _shards(manifest):
-        if shard.start >= n:
-            break
-        td = _shard_samples(path, shard, n)
-        for start in range(0, td.batch_size[0], 4096):
-            rb.extend(td[start : start + 4096])
+    rb = _fill(path, manifest, 0, n, sampler, batch_size, scratch_dir)
     if len(rb) != info["samples"]:
         raise CheckpointError(
             Path(path), "dataset", f"holds {len(rb)} samples, its manifest {info['samples']}"
@@ -287,6 +289,12 @@ def _load_slice(path, first: int, episodes: int, sampler, batch_size, scratch_di
         raise ValueError(
             f"episodes {first}..{stop - 1}: the dataset {str(path)!r} holds episodes 0..{held - 1}"
         )
+    rb = _fill(path, manifest, first, stop, sampler, batch_size, scratch_dir)
+    return rb, {"samples": len(rb), "first": first, "episodes_planned": episodes}
+
+
+def _fill(path, manifest, first: int, stop: int, sampler, batch_size, scratch_dir):
+    """A live buffer of exactly the samples of episodes [first, stop), in episode-id order."""
     parts = [
         _shard_samples(path, s, stop, first=first)
         for s in _shards(manifest)
@@ -301,7 +309,7 @@ def _load_slice(path, first: int, episodes: int, sampler, batch_size, scratch_di
     for td in parts:
         for start in range(0, td.batch_size[0], 4096):
             rb.extend(td[start : start + 4096])
-    return rb, {"samples": len(rb), "first": first, "episodes_planned": episodes}
+    return rb
 
 
 # --- building ------------------------------------------------------------------------------------
@@ -424,7 +432,6 @@ def build_dataset(
 def _collect_shard(collector, specs, index: int, start: int, stop: int, out: Path) -> Shard:
     """Collect episodes [start, stop), retrying those that lost frames; save them as one buffer."""
     from caps_rl.data.collect import CollectStats
-    from caps_rl.sim.scenarios import FAMILIES
 
     t0 = time.perf_counter()
     kept: dict[int, TensorDictBase] = {}
@@ -455,11 +462,7 @@ def _collect_shard(collector, specs, index: int, start: int, stop: int, out: Pat
         add_samples(rb, samples)
         save_buffer(rb, out / SHARDS / shard.name, {"kind": DATASET_KIND, "shard": index})
         good = samples[ok]
-        fam, ep = good["meta", "family"].long(), good["meta", "episode"].long()
-        for i, f in enumerate(FAMILIES):
-            rows = fam == i
-            if bool(rows.any()):
-                shard.families[f] = [int(torch.unique(ep[rows]).numel()), int(rows.sum())]
+        shard.families = _family_counts(good)
         shard.samples = len(rb)
         shard.critical = int(good["meta", "critical"].sum())
     else:
