@@ -273,6 +273,9 @@ class OfflineConfig:
     build: str | None = None  # the command that builds the dataset (said when it is missing)
     # deferred re-weighting: this fraction of stage II's steps draws uniformly before the sampler's
     uniform_first: float = 0.0
+    # the learning curve: stage II steps (ascending, below stage2.steps) after which the deployed
+    # planner is also saved, for the grid to evaluate on val (the last point: the final planner)
+    snapshots: list[int] = field(default_factory=list)
 
 
 @dataclass
@@ -386,6 +389,21 @@ def _number(
         raise ConfigError(key, f"must be {'<' if hi_open else '<='} {hi}, got {value!r}")
 
 
+def _snapshots(steps: list, total) -> None:
+    """``offline.snapshots``: integers, strictly ascending, each in [1, stage2.steps)."""
+    for i, n in enumerate(steps):
+        _number(f"offline.snapshots[{i}]", n, 1, integer=True)
+        if n >= total:
+            raise ConfigError(
+                f"offline.snapshots[{i}]",
+                f"{n} is not below stage2.steps={total} (the final planner is the last point)",
+            )
+        if i and n <= steps[i - 1]:
+            raise ConfigError(
+                f"offline.snapshots[{i}]", f"{n} does not follow {steps[i - 1]}: must ascend"
+            )
+
+
 def _choice(key: str, value, valid: tuple[str, ...]) -> None:
     if value not in valid:
         raise ConfigError(key, f"unknown value {value!r}; valid: {', '.join(valid)}")
@@ -420,6 +438,7 @@ def validate(cfg: TrainConfig) -> None:
     if off.episodes is not None:
         _number("offline.episodes", off.episodes, 1, integer=True)
     _number("offline.uniform_first", off.uniform_first, 0.0, 1.0)
+    _snapshots(list(off.snapshots), cfg.stage2.steps)
     _choice("perception", cfg.perception, PERCEPTIONS)
     if not isinstance(cfg.noise, NoiseParams):
         raise ConfigError("noise", f"must be a NoiseParams, got {cfg.noise!r}")

@@ -166,6 +166,7 @@ offline:
   episodes: null        # its first n episodes (null: all)
   build: null           # the command that builds it (said when it is missing)
   uniform_first: 0.0    # deferred re-weighting: this fraction of stage II draws uniformly first
+  snapshots: []         # learning curve: stage II steps after which the planner is also saved (val-evaluated)
 
 # a run writes only into run_dir: no outputs/ folder, no working-dir change
 hydra:

@@ -282,6 +282,23 @@ def cell_eval(
     )
 
 
+def curve_evals(grid: GridConfig, cfg, snapshots: dict[int, Path], print_fn=print) -> dict:
+    """The learning curve of an offline cell: each stage II snapshot (``offline.snapshots``) on
+    val, as ``{"<steps>": final_eval result}``, cached in the run dir like the final suites."""
+    out = {}
+    for steps, planner in sorted(snapshots.items()):
+        print_fn(f"[grid] learning curve: the planner after {steps} stage II steps on val")
+        out[str(steps)] = cell_eval(
+            grid,
+            "val",
+            planner,
+            cfg.perception,
+            cfg.noise,
+            cache=Path(cfg.run_dir) / "eval" / f"curve_{steps}.json",
+        )
+    return out
+
+
 def run_cell(grid: GridConfig, variant: str, seed: int, print_fn=print) -> dict:
     """Train (or resume) and evaluate one cell; write its JSON and planner; return the record."""
     import json
@@ -324,9 +341,17 @@ def run_cell(grid: GridConfig, variant: str, seed: int, print_fn=print) -> dict:
             from caps_rl.experiments.offline_cell import train_offline_cell
 
             print_fn(f"[grid] offline cell {variant} seed {seed} in {cfg.run_dir}")
+            if cfg.offline.snapshots and "val" not in grid.final_suites:
+                raise ConfigError(
+                    "final_suites",
+                    f"{list(grid.final_suites)} lacks val, the suite of the learning curve that "
+                    "offline.snapshots asks for (its last point is the final planner on val)",
+                )
             summary = train_offline_cell(cfg, print_fn=print_fn)
             planner = summary["planner"]
             record["dataset"] = summary["dataset"]
+            if summary["snapshots"]:
+                record["curve"] = curve_evals(grid, cfg, summary["snapshots"], print_fn)
         else:
             print_fn(f"[grid] cell {variant} seed {seed}: {cfg.rounds} rounds in {cfg.run_dir}")
             summary = ContinualTrainer(cfg, print_fn=print_fn).run()
@@ -350,6 +375,8 @@ def run_cell(grid: GridConfig, variant: str, seed: int, print_fn=print) -> dict:
         shutil.copyfile(planner, planner_file)
     phases = {p: sum(float(h.get(f"{p}_s") or 0.0) for h in history) for p in PHASES}
     final_s = {s: float(e.get("wall_s", 0.0)) for s, e in evals.items()}
+    if record.get("curve"):  # the learning curve's evaluations count as final evals of val
+        final_s["curve"] = sum(float(e.get("wall_s", 0.0)) for e in record["curve"].values())
     total = time.perf_counter() - t0
     record.update(
         config=config,
@@ -418,6 +445,7 @@ __all__ = [
     "cell_eval",
     "cell_path",
     "compose_train_config",
+    "curve_evals",
     "final_eval",
     "load_grid_config",
     "run_cell",

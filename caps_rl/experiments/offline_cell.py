@@ -9,7 +9,11 @@ by ``scripts/collect.py`` (caps_rl.data.dataset), then, with the variant's sampl
    k-means for the trajectory baselines;
 2. stage II, ``stage2.steps`` x ``stage2.batch_size`` draws through the sampler; with
    ``offline.uniform_first`` = f > 0, the first f of the steps draw uniformly and the sampler takes
-   over for the rest (deferred re-weighting, Cao et al. 2019).
+   over for the rest (deferred re-weighting, Cao et al. 2019). After each step count listed in
+   ``offline.snapshots`` the deployed planner is saved too (``planner_step<n>.pt``): the learning
+   curve. The optimiser's learning rate is constant, so the snapshot after n steps is the planner
+   an n-step cell trains, draw for draw (for the plain samplers; a deferred cell's switch point
+   moves with its length).
 
 Crash-safe by phase: stage I's model and cluster ids, then the planner, are written atomically
 into the run dir as each phase ends, with the config they belong to; a re-run of the same cell
@@ -196,6 +200,26 @@ def train_offline_cell(cfg: TrainConfig, print_fn=print) -> dict:
             ema = make_ema(planner, cfg.stage2.ema_decay)
             steps = cfg.stage2.steps
             first = int(round(cfg.offline.uniform_first * steps))
+            deployed = planner if ema is None else ema.module
+            from caps_rl.sim.perception import perception_kwargs
+
+            trained = {"perception": "privileged", **perception_kwargs(cfg.perception, cfg.noise)}
+            snapshots: dict[str, str] = {}
+
+            def snapshot(offset: int):
+                """on_step of a stage II part that starts after ``offset`` steps."""
+                wanted = set(cfg.offline.snapshots)
+
+                def on_step(done_steps: int) -> None:
+                    if offset + done_steps in wanted:
+                        file = run_dir / snapshot_name(offset + done_steps)
+                        _write_atomic(
+                            file, {**planner_entries(deployed), "trained_perception": trained}
+                        )
+                        snapshots[str(offset + done_steps)] = file.name
+
+                return on_step
+
             stats: dict[str, Any] = {}
             if first:  # deferred re-weighting: uniform draws from the same storage first
                 from torchrl.data import RandomSampler, TensorDictReplayBuffer
@@ -204,21 +228,22 @@ def train_offline_cell(cfg: TrainConfig, print_fn=print) -> dict:
                     storage=rb.storage, sampler=RandomSampler(), batch_size=cfg.stage2.batch_size
                 )
                 run = {**_phase_cfg(cfg, cfg.stage2, 2), "steps": first}
-                stats["uniform"] = run_stage2(planner, opt, uniform, run, ema=ema)
+                stats["uniform"] = run_stage2(
+                    planner, opt, uniform, run, ema=ema, on_step=snapshot(0)
+                )
             if steps - first:
                 run = {**_phase_cfg(cfg, cfg.stage2, 3 if first else 2), "steps": steps - first}
-                stats["sampler"] = run_stage2(planner, opt, rb, run, strategy=strategy, ema=ema)
+                stats["sampler"] = run_stage2(
+                    planner, opt, rb, run, strategy=strategy, ema=ema, on_step=snapshot(first)
+                )
             last = stats.get("sampler") or stats.get("uniform") or {}
             done = {
                 "stage2_loss": last.get("loss_last"),
                 "draw_rare_share": _mean_draw(stats, "draw/rare_share"),
                 "draw_critical_share": _mean_draw(stats, "draw/critical_share"),
                 "stage2_draws": steps * cfg.stage2.batch_size,
+                "snapshots": snapshots,
             }
-            deployed = planner if ema is None else ema.module
-            from caps_rl.sim.perception import perception_kwargs
-
-            trained = {"perception": "privileged", **perception_kwargs(cfg.perception, cfg.noise)}
             _write_atomic(run_dir / "stage2.json", done)
             _write_atomic(
                 planner_file, {**planner_entries(deployed), "trained_perception": trained}
@@ -234,7 +259,19 @@ def train_offline_cell(cfg: TrainConfig, print_fn=print) -> dict:
         "samples": info["samples"],
         "rare_episodes": info["rare_episodes"],
     }
-    return {"history": [rec], "planner": planner_file, "dataset": dataset, "rounds": 1}
+    snapshots = {int(n): run_dir / f for n, f in (rec.get("snapshots") or {}).items()}
+    return {
+        "history": [rec],
+        "planner": planner_file,
+        "dataset": dataset,
+        "rounds": 1,
+        "snapshots": snapshots,
+    }
+
+
+def snapshot_name(steps: int) -> str:
+    """The file of the learning-curve snapshot after ``steps`` stage II steps, in the run dir."""
+    return f"planner_step{steps:07d}.pt"
 
 
 def _mean_draw(stats: dict, key: str) -> float | None:
@@ -248,4 +285,11 @@ def _mean_draw(stats: dict, key: str) -> float | None:
     return sum(v * n for v, n in parts) / total
 
 
-__all__ = ["DATA_ENV", "check_dataset", "dataset_path", "datasets_dir", "train_offline_cell"]
+__all__ = [
+    "DATA_ENV",
+    "check_dataset",
+    "dataset_path",
+    "datasets_dir",
+    "snapshot_name",
+    "train_offline_cell",
+]

@@ -627,10 +627,14 @@ def _curve_table(curves: Mapping) -> str:
 
 
 def plot_learning_curve(
-    cells: Iterable[Mapping], path: Path, sizing: Mapping | None = None
+    cells: Iterable[Mapping],
+    path: Path,
+    sizing: Mapping | None = None,
+    curve: Mapping | None = None,
 ) -> None:
-    """Val SR against stage II draws, mean over seeds: the periodic evals of the cells and the
-    sizing runs' curves (``load_sizing_curves``)."""
+    """Val SR against stage II draws, mean over seeds: the periodic evals of the cells, the
+    sizing runs' curves (``load_sizing_curves``) and the offline cells' curves with their CIs
+    (``summarize_curve``)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -651,6 +655,14 @@ def plot_learning_curve(
     for v, pts in sorted(curves.items()):
         xs = sorted(pts)
         ax.plot(xs, [float(np.mean(pts[x])) for x in xs], marker="o", label=LABELS.get(v, v))
+    for v, pts in sorted((curve or {}).get("samplers", {}).items()):
+        pts = [p for p in pts if p["sr"] is not None]
+        xs = [p["draws"] for p in pts]
+        (line,) = ax.plot(xs, [p["sr"][0] for p in pts], marker="o", label=LABELS.get(v, v))
+        lo, hi = [p["sr"][1] for p in pts], [p["sr"][2] for p in pts]
+        ax.fill_between(xs, lo, hi, color=line.get_color(), alpha=0.15)
+    if curve:
+        ax.set_xscale("log")
     ax.set_xlabel("stage II draws (samples)")
     ax.set_ylabel("SR % on val")
     if ax.get_legend_handles_labels()[0]:
@@ -661,6 +673,79 @@ def plot_learning_curve(
 
 
 # ----------------------------------------------------------------------------- the document
+
+
+def _curve_points(cell: Mapping) -> dict[int, Mapping]:
+    """An offline cell's learning curve, ``{stage II steps: its val eval}``: the snapshots
+    (``curve``) and the final planner's val eval at the cell's ``stage2.steps``."""
+    points = {int(k): v for k, v in (cell.get("curve") or {}).items()}
+    if points and "val" in cell.get("evals", {}):
+        points[int(cell["config"]["stage2"]["steps"])] = cell["evals"]["val"]
+    return points
+
+
+def summarize_curve(cells: Iterable[Mapping]) -> dict | None:
+    """The learning curves of the offline cells that have one (None if none does):
+    ``{"suite": "val", "samplers": {variant: [{"steps", "draws", "seeds", "sr", "rare_sr"}]},
+    "plateau": {variant: draws}, "budget_draws": n}``. A variant's plateau is its first point
+    that no later point beats: every later point's paired SR difference to it (same seeds, same
+    scenarios) has a CI reaching 0 or below. The budget is the largest plateau of the variants, so
+    every variant of the size gets the same draws."""
+    from caps_rl.sim.scenarios import RARE_FAMILIES
+
+    groups: dict[str, list[Mapping]] = {}
+    for c in cells:
+        if _curve_points(c):
+            groups.setdefault(variant_label(c), []).append(c)
+    if not groups:
+        return None
+    out: dict[str, list] = {}
+    plateau: dict[str, int] = {}
+    for variant, group in sorted(groups.items()):
+        group = sorted(group, key=lambda c: c["cell"]["seed"])
+        batch = int(group[0]["config"]["stage2"]["batch_size"])
+        common = sorted(set.intersection(*(set(_curve_points(c)) for c in group)))
+        at = {
+            n: [{"cell": c["cell"], "evals": {"val": _curve_points(c)[n]}} for c in group]
+            for n in common
+        }
+        out[variant] = [
+            {
+                "steps": n,
+                "draws": n * batch,
+                "seeds": [c["cell"]["seed"] for c in group],
+                "sr": _ci(at[n], "val", "sr"),
+                "rare_sr": _ci(at[n], "val", "sr", lambda r: r["family"] in RARE_FAMILIES),
+            }
+            for n in common
+        ]
+        for i, n in enumerate(common):
+            later = [_paired(at[m], at[n], "val", "sr") for m in common[i + 1 :]]
+            if all(d is None or d[1] <= 0 for d in later):
+                plateau[variant] = n * batch
+                break
+    return {
+        "suite": "val",
+        "samplers": out,
+        "plateau": plateau,
+        # False: the plateau is the last point, so the curve may still be rising beyond it
+        "plateau_reached": {v: plateau[v] < out[v][-1]["draws"] for v in plateau},
+        "budget_draws": max(plateau.values()),
+    }
+
+
+def curve_table(curve: Mapping) -> str:
+    """The offline learning curves: val SR [CI] per variant at each number of draws, the plateau."""
+    draws = sorted({p["draws"] for pts in curve["samplers"].values() for p in pts})
+    rows = []
+    for v, pts in sorted(curve["samplers"].items()):
+        by = {p["draws"]: p for p in pts}
+        rows.append(
+            [LABELS.get(v, v), _seeds(pts[0])]
+            + [_fmt(by[d]["sr"]) if d in by else "–" for d in draws]
+            + [f"{curve['plateau'][v]:,}" + ("" if curve["plateau_reached"][v] else " (last)")]
+        )
+    return _table(["variant", "seeds", *(f"{d:,} draws" for d in draws), "plateau"], rows)
 
 
 def _dump(obj) -> str:
@@ -678,7 +763,8 @@ def write_report(results_dir: str | Path, preset: str, docs: str | Path) -> dict
     curve_png = docs.with_name(f"{preset}_val_curve.png")
     plot_family_sr(bench, fam_png)
     sizing = load_sizing_curves(results_dir)
-    plot_learning_curve(cells, curve_png, sizing)
+    curve = summarize_curve(cells)
+    plot_learning_curve(cells, curve_png, sizing, curve)
     designs = load_designs(results_dir)
     commits = sorted({c.get("commit") or "unknown" for c in cells})
     budget = next((c["config"] for c in cells if c.get("config")), None)
@@ -697,7 +783,16 @@ def write_report(results_dir: str | Path, preset: str, docs: str | Path) -> dict
         "counts as a failure. The paper's figures (CARLA, Bench2Drive) are theirs, for reference.",
         "",
     ]
-    if budget is not None:
+    if budget is not None and budget.get("offline", {}).get("dataset"):
+        off = budget["offline"]
+        lines += [
+            f"Every cell: the first {off['episodes']} episodes of dataset `{off['dataset']}`, "
+            f"stage I {budget['stage1']['steps']} x {budget['stage1']['batch_size']}, "
+            f"stage II {budget['stage2']['steps']} x {budget['stage2']['batch_size']}, "
+            f"encoder d_model {budget['model']['encoder']['d_model']}.",
+            "",
+        ]
+    elif budget is not None:
         lines += [
             "Budget of every cell: "
             f"{budget['rounds']} rounds x {budget['collect']['episodes_per_round']} episodes, "
@@ -780,6 +875,20 @@ def write_report(results_dir: str | Path, preset: str, docs: str | Path) -> dict
         "",
         _curve_table(sizing),
         "",
+        *(
+            [
+                "Offline cells: each planner saved after the listed stage II draws "
+                "(`offline.snapshots`) and the final one, on all of val; SR with its CI over seeds "
+                "and scenarios. Plateau: the first point that no later point beats (every later "
+                "point's paired SR difference to it has a CI reaching 0); `(last)`: the curve may "
+                f"still rise past it. The budget of this size: {curve['budget_draws']:,} draws.",
+                "",
+                curve_table(curve),
+                "",
+            ]
+            if curve
+            else []
+        ),
         f"![SR on val against stage II draws]({curve_png.name})",
         "",
     ]
@@ -793,10 +902,20 @@ def write_report(results_dir: str | Path, preset: str, docs: str | Path) -> dict
     }
     if "dataset" in bench:  # an offline preset: the fixed dataset its cells trained on
         summary["dataset"] = bench["dataset"]
+    if curve:
+        summary["curve"] = curve
     out = Path(results_dir) / preset / SUMMARY_FILE
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(_dump(summary))
     return bench
 
 
-__all__ = ["load_cells", "load_composition", "row_value", "summarize", "write_report"]
+__all__ = [
+    "curve_table",
+    "load_cells",
+    "load_composition",
+    "row_value",
+    "summarize",
+    "summarize_curve",
+    "write_report",
+]

@@ -46,14 +46,15 @@ class Stage2RunConfig(StageRunConfig):
 
 
 def run_stage2(
-    planner, optimizer, buffer, cfg=None, *, strategy=None, ema=None
+    planner, optimizer, buffer, cfg=None, *, strategy=None, ema=None, on_step=None
 ) -> dict[str, float]:
     """Train `planner` (a `Planner`) `cfg.steps` steps on the buffer sampler's draws.
 
     optimizer: the caller's (None: a fresh AdamW with cfg.lr). strategy: the `SamplingStrategy`
     (its `after_step` updates PER priorities); without one, a `PrioritizedSampler` still gets its
     priorities from the loss. ema: an ``AveragedModel`` of the planner (`common.make_ema`), updated
-    after every optimiser step. Returns scalars: mean / first / last loss, samples/s, sampling and
+    after every optimiser step. on_step: called with the number of steps done after each one (the
+    offline cell's learning-curve snapshots); it does not touch the draws. Returns scalars: mean / first / last loss, samples/s, sampling and
     training time, and what was drawn (rare-family share, critical share, family shares ...).
     """
     cfg = resolve(cfg, Stage2RunConfig)
@@ -93,6 +94,8 @@ def run_stage2(
         train_s += t2 - t1
         draws.add(batch, weights)
         loss = step_stats.add(step, out, grad_norm)
+        if on_step is not None:
+            on_step(step + 1)
         if step % 10 == 0:
             bar.set_postfix(loss=f"{loss:.3f}")
     bar.close()

@@ -19,13 +19,15 @@ from caps_rl.train.offline import CollectRunConfig, collect_dataset
 pytestmark = pytest.mark.slow
 
 
-def _bench(tmp_path: Path, data: Path, *args: str) -> subprocess.CompletedProcess:
+def _bench(
+    tmp_path: Path, data: Path, *args: str, overrides: tuple[str, ...] = (), suites: str = "val"
+) -> subprocess.CompletedProcess:
     """scripts/benchmark.py on the offline smoke preset (test_grid's runner), on ``data``."""
     return grid_bench(
         tmp_path,
         "preset=offline_smoke",
-        f"overrides=[offline.dataset={data}]",
-        "final_suites=[val]",
+        "overrides=[" + ",".join(f"'{o}'" for o in [f"offline.dataset={data}", *overrides]) + "]",
+        f"final_suites=[{suites}]",
         "final_limit=2",
         "eval_workers=0",
         *args,
@@ -100,3 +102,75 @@ def test_offline_cell_errors_name_the_key(tmp_path, dataset):
 
     with pytest.raises(ConfigError, match="offline.dataset: .*scripts/benchmark.py"):
         ContinualTrainer(compose_train_config(["preset=offline_smoke", f"run_dir={tmp_path}/r"]))
+
+
+def test_snapshot_after_n_steps_is_the_n_step_cell(tmp_path, dataset):
+    """The learning curve's premise: the planner saved after n of N stage II steps is, bit for bit,
+    the planner of the same cell trained n steps (constant learning rate, the same draws)."""
+    from caps_rl.experiments.offline_cell import snapshot_name, train_offline_cell
+
+    def cell(name: str, *overrides: str) -> dict:
+        cfg = compose_train_config(
+            [
+                "preset=offline_smoke",
+                f"offline.dataset={dataset}",
+                "sampler.name=caps",
+                f"run_dir={tmp_path / name}",
+                *overrides,
+            ]
+        )
+        return train_offline_cell(cfg, print_fn=lambda *_: None)
+
+    long = cell("long", "stage2.steps=5", "offline.snapshots=[2,3]")
+    short = cell("short", "stage2.steps=2")
+    assert sorted(long["snapshots"]) == [2, 3]
+    assert long["snapshots"][2] == tmp_path / "long" / snapshot_name(2)
+    assert long["history"][0]["snapshots"] == {"2": snapshot_name(2), "3": snapshot_name(3)}
+    assert short["snapshots"] == {}
+    snap, done = _weights(long["snapshots"][2]), _weights(short["planner"])
+    assert snap.keys() == done.keys()
+    for key in snap:
+        assert torch.equal(snap[key], done[key]), key
+    later = _weights(long["snapshots"][3])
+    assert any(not torch.equal(later[k], snap[k]) for k in snap)  # the steps after it still train
+
+
+def test_offline_learning_curve_cell(tmp_path, dataset):
+    """A cell with snapshots evaluates each on val into its JSON's ``curve``; the report tabulates
+    the curve with CIs beside the final planner's point; without val among the final suites the
+    grid refuses, naming the key."""
+    res = _bench(
+        tmp_path,
+        dataset,
+        "samplers=[uniform]",
+        "seeds=[0]",
+        overrides=("offline.snapshots=[2]",),
+    )
+    assert res.returncode == 0, res.stdout[-3000:] + res.stderr[-3000:]
+    cell = json.loads((tmp_path / "results" / "offline_smoke" / "uniform_seed0.json").read_text())
+    assert list(cell["curve"]) == ["2"] and len(cell["curve"]["2"]["scenarios"]) == 2
+    assert cell["wall_s"]["final_eval"]["curve"] >= 0
+    summary = json.loads((tmp_path / "results" / "offline_smoke" / "summary.json").read_text())
+    points = summary["curve"]["samplers"]["uniform"]
+    assert [p["draws"] for p in points] == [2 * 8, 4 * 8]
+    assert all(len(p["sr"]) == 3 and p["seeds"] == [0] for p in points)
+    (tmp_path / "b").mkdir()
+    bad = _bench(
+        tmp_path / "b",
+        dataset,
+        "samplers=[uniform]",
+        "seeds=[0]",
+        overrides=("offline.snapshots=[2]",),
+        suites="bench220",
+    )
+    assert bad.returncode != 0
+    assert "final_suites: ['bench220'] lacks val" in bad.stderr + bad.stdout
+
+
+def test_snapshot_errors_name_the_key():
+    with pytest.raises(ConfigError, match=r"offline.snapshots\[1\]: 2 does not follow 3"):
+        compose_train_config(["preset=offline_smoke", "offline.snapshots=[3,2]"])
+    with pytest.raises(ConfigError, match=r"offline.snapshots\[0\]: 4 is not below stage2.steps"):
+        compose_train_config(["preset=offline_smoke", "offline.snapshots=[4]"])
+    with pytest.raises(ConfigError, match=r"offline.snapshots\[0\]: must be >= 1"):
+        compose_train_config(["preset=offline_smoke", "offline.snapshots=[0]"])

@@ -146,3 +146,44 @@ def test_sizing_curves_become_draws_against_mean_sr(tmp_path):
     curves = load_sizing_curves(tmp_path)
     assert curves == {"caps": {100: [50.0, 60.0], 300: [70.0]}}
     assert load_sizing_curves(tmp_path / "missing") == {}
+
+
+def test_offline_learning_curve_plateau_is_the_first_point_no_later_point_beats():
+    """Val SR after 100, 200, 400 steps (snapshots) and 800 (the final planner): a clear rise
+    from 100 to 200, then flat within noise; the plateau is 200 steps, at batch 4 800 draws."""
+    from caps_rl.experiments.report import curve_table, summarize_curve
+
+    rng = np.random.default_rng(1)
+    cells = []
+    for seed in range(3):
+        base = rng.random(80) < 0.4
+        rises = base | (rng.random(80) < 0.6)  # about +35 points
+        flat = [rises.copy() for _ in range(3)]
+        for f in flat:  # two scenarios flip either way: noise, no trend
+            i, j = rng.choice(80, 2, replace=False)
+            f[i], f[j] = not f[i], not f[j]
+        snaps = {100: base, 200: rises, 400: flat[0]}
+        cell = _cell("uniform", seed, flat[1])
+        cell["config"] = {"stage2": {"steps": 800, "batch_size": 4}}
+        cell["curve"] = {
+            str(n): _cell("uniform", seed, s)["evals"]["val"] for n, s in snaps.items()
+        }
+        cells.append(cell)
+    cells.append(_cell("caps", 0, [1, 0]))  # no curve: not in it
+    curve = summarize_curve(cells)
+    points = curve["samplers"]["uniform"]
+    assert [p["steps"] for p in points] == [100, 200, 400, 800]
+    assert [p["draws"] for p in points] == [400, 800, 1600, 3200]
+    assert points[1]["sr"][0] > points[0]["sr"][2]  # the rise is beyond the first CI
+    assert curve["plateau"] == {"uniform": 800} and curve["plateau_reached"] == {"uniform": True}
+    assert curve["budget_draws"] == 800 and set(curve["samplers"]) == {"uniform"}
+    assert curve_table(curve).splitlines()[-1] == (
+        "| Uniform (no clustering) | 3 | 38.8 [30.0, 47.5] | 78.3 [72.9, 83.8] "
+        "| 79.2 [72.1, 85.4] | 77.5 [72.1, 82.9] | 800 |"
+    )
+    # a curve still rising at its last point: the plateau is that point, marked as not reached
+    for c in cells[:3]:
+        c["evals"]["val"] = _cell("uniform", 0, [True] * 80)["evals"]["val"]
+    rising = summarize_curve(cells)
+    assert rising["plateau"] == {"uniform": 3200} and not rising["plateau_reached"]["uniform"]
+    assert summarize_curve(cells[3:]) is None
