@@ -1,4 +1,5 @@
-"""The one place caps-rl reads checkpoint files: nothing in a file can run code, every failure is one line.
+"""The one place caps-rl reads and writes checkpoint files: nothing read can run code, every
+failure is one line, every write is atomic.
 
 A checkpoint is something people download and share, so loading one must never execute what it holds:
 
@@ -12,6 +13,10 @@ A checkpoint is something people download and share, so loading one must never e
 - `reading(path, what)`: any other read (TorchRL's JSON + memmap writer and sampler dumps, a JSON
   manifest) with its failures turned into the same error.
 
+Writes: `save_checkpoint` (torch) and `write_json_atomic` (strict JSON) write a temp file in the
+target's folder, fsync it and rename it over the target; `CHECKPOINT_MARKER` is the file a round
+checkpoint folder gets last, and `latest_checkpoint` the newest folder that has it.
+
 Every failure is a `CheckpointError` (a ValueError, so the scripts' "bad input" path reports it and
 exits with status 2) whose message is one line: the file, what it should have been, what is wrong.
 """
@@ -20,12 +25,17 @@ from __future__ import annotations
 
 import contextlib
 import json
+import math
 import os
 import re
+import tempfile
 import zipfile
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
+
+import torch
+from tensordict import TensorDict
 
 ZIP_MAGIC = b"PK\x03\x04"  # torch.save writes a zip archive (the default since torch 1.6)
 _GLOBAL = re.compile(r"GLOBAL ([\w.]+)")
@@ -84,8 +94,6 @@ def load_checkpoint(
     what: what the file should be ("planner checkpoint", "trainer state" ...), for the message.
     kind: the type the loaded object must have (default dict).
     """
-    import torch
-
     path = Path(path)
     size = check_file(path, what)
     try:
@@ -171,8 +179,6 @@ def _leaves(folder: Path, meta: dict, prefix: tuple = ()) -> Iterator[tuple]:
 
 def load_tensordict(path: str | os.PathLike, *, what: str):
     """A memory-mapped TensorDict folder, read-only, pickled entries refused, every entry present."""
-    from tensordict import TensorDict
-
     path = Path(path)
     if not path.exists():
         raise CheckpointError(path, what, "no such directory")
@@ -202,6 +208,54 @@ def load_tensordict(path: str | os.PathLike, *, what: str):
     return td
 
 
+def save_checkpoint(path: str | os.PathLike, checkpoint: dict[str, Any]) -> Path:
+    """`torch.save` to a temp file next to `path`, fsynced, then renamed: never a half-written
+    checkpoint (the one policy of every caps-rl write; `write_json_atomic` is its JSON twin)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    with open(tmp, "wb") as f:
+        torch.save(checkpoint, f)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+    return path
+
+
+def _json_safe(obj):
+    """NaN / inf -> None (strict JSON), numpy scalars -> Python."""
+    if isinstance(obj, dict):
+        return {str(k): _json_safe(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_json_safe(v) for v in obj]
+    if hasattr(obj, "item") and not isinstance(obj, (str, bytes)):
+        obj = obj.item()
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return None
+    return obj
+
+
+def write_json_atomic(path: str, payload) -> None:
+    """Write ``payload`` as strict JSON to ``path`` via a temp file in the same folder + os.replace."""
+    folder = os.path.dirname(os.path.abspath(path))
+    os.makedirs(folder, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=".tmp_", suffix=".json", dir=folder)
+    try:
+        with os.fdopen(fd, "w") as fh:
+            json.dump(_json_safe(payload), fh, indent=2, allow_nan=False)
+            fh.write("\n")
+            fh.flush()
+            os.fsync(fh.fileno())
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes it private; results are ordinary files
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
 __all__ = [
     "CheckpointError",
     "check_file",
@@ -212,4 +266,24 @@ __all__ = [
     "one_line",
     "reading",
     "require_keys",
+    "save_checkpoint",
+    "write_json_atomic",
 ]
+
+
+CHECKPOINT_MARKER = "COMPLETE"  # file in a checkpoint dir written last: the round is complete
+
+
+def latest_checkpoint(run_dir: str) -> str | None:
+    """The newest complete round checkpoint in ``run_dir/checkpoints`` (marker file present)."""
+    root = os.path.join(run_dir, "checkpoints")
+    if not os.path.isdir(root):
+        return None
+    done = [
+        d
+        for d in os.listdir(root)
+        if d.startswith("round_") and os.path.isfile(os.path.join(root, d, CHECKPOINT_MARKER))
+    ]
+    if not done:
+        return None
+    return os.path.join(root, max(done, key=lambda d: int(d.split("_", 1)[1])))

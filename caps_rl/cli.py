@@ -4,6 +4,8 @@ from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
 
+from caps_rl.sim.scenarios import FAMILIES
+
 
 def parse_key_values(
     argv: Sequence[str], defaults: Mapping, minimum: Mapping | None = None
@@ -36,8 +38,6 @@ def parse_key_values(
 
 def parse_families(value: str, key: str = "families") -> list[str]:
     """``all`` or a comma list of scenario family names -> the names; bad ones exit naming them."""
-    from caps_rl.sim.scenarios import FAMILIES
-
     names = list(FAMILIES) if value == "all" else str(value).split(",")
     bad = [f for f in names if f not in FAMILIES]
     if bad:

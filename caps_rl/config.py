@@ -16,40 +16,33 @@ from __future__ import annotations
 import math
 import os
 import re
-from dataclasses import dataclass, field, replace
+from dataclasses import asdict, dataclass, field, replace
 from typing import Any
 
+from hydra.core.config_store import ConfigStore
+from omegaconf import OmegaConf
+from omegaconf.errors import OmegaConfBaseException
+
+from caps_rl.checkpoint import CHECKPOINT_MARKER, latest_checkpoint
+from caps_rl.clustering.oracle import ORACLE_CLUSTERS
+from caps_rl.clustering.registry import NAMES, STRATEGIES
+from caps_rl.data.collect import BACKENDS
 from caps_rl.data.sampler import UNLABELLED_MODES, WEIGHTINGS
+from caps_rl.device import DEVICES, is_device
+from caps_rl.eval.probe import KeyframeRule
 from caps_rl.models.decoder import DecoderConfig
 from caps_rl.models.encoder import EncoderConfig
 from caps_rl.models.fsq import FSQConfig
-from caps_rl.models.planner import QUANTIZERS, STAGE1_FUTURES
+from caps_rl.models.planner import QUANTIZERS, STAGE1_FUTURES, Stage1Config
 from caps_rl.models.rvq import RVQConfig
 from caps_rl.models.vq import VQConfig
 from caps_rl.sim.perception import PERCEPTIONS, NoiseParams
 
 SCHEMA_NAME = "continual_train_schema"
 
-BACKENDS = ("process", "ray")
-DEVICES = "cpu, cuda[:n], mps"  # the device names a config accepts
-
-
-def is_device(name) -> bool:
-    """A device name of DEVICES (the index of cuda:n is checked where the device is used)."""
-    return isinstance(name, str) and (name == "cpu" or name.startswith(("cuda", "mps")))
-
 
 BETA_SCHEDULES = ("constant", "linear", "exponential")
-SAMPLERS = (
-    "caps",
-    "caps_no_agents",
-    "caps_no_agents_map",
-    "caps_oracle",
-    "uniform",
-    "endpoint",
-    "anchor",
-    "per",
-)
+SAMPLERS = NAMES  # clustering.registry owns the sampler names
 LOGGER_MODES = ("offline", "online", "disabled")
 EVAL_SUITES = ("quick", "val", "bench220")
 # W&B's own spellings of WANDB_MODE -> ours
@@ -60,7 +53,6 @@ _WANDB_MODE_ALIASES = {
     "run": "online",
     "disabled": "disabled",
 }
-CHECKPOINT_MARKER = "COMPLETE"  # file in a checkpoint dir written last: the round is complete
 
 
 class ConfigError(ValueError):
@@ -205,30 +197,6 @@ class Stage2Params:
     ema_decay: float = 0.0
 
 
-KEYFRAME_SIGNALS = ("quantised", "continuous")
-
-
-@dataclass
-class KeyframeRule:
-    """The key-frame probe's detection rule (``caps_rl.eval.probe``): frame t is a key frame when
-    the modified z-score of ``d_t = |z_t - z_(t-1)|`` exceeds ``z_threshold``, the largest jump
-    within ``min_gap_s`` kept."""
-
-    signal: str = "quantised"  # quantised: z = z_q (the VQ code vector) | continuous: z = z_e
-    z_threshold: float = 3.5  # [-] modified z-score a jump must exceed (Iglewicz-Hoaglin)
-    min_gap_s: float = 1.0  # [s] key frames at least this far apart
-
-    def __post_init__(self) -> None:
-        if self.signal not in KEYFRAME_SIGNALS:
-            raise ValueError(
-                f"keyframes.signal must be one of {list(KEYFRAME_SIGNALS)}, got {self.signal!r}"
-            )
-        for name in ("z_threshold", "min_gap_s"):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, (int, float)) or value < 0:
-                raise ValueError(f"keyframes.{name} must be a number >= 0, got {value!r}")
-
-
 @dataclass
 class EvalConfig:
     """Closed-loop evaluation of the learned planner."""
@@ -313,8 +281,6 @@ class TrainConfig:
 
 def register() -> None:
     """Put the schema in Hydra's ConfigStore (idempotent)."""
-    from hydra.core.config_store import ConfigStore
-
     ConfigStore.instance().store(name=SCHEMA_NAME, node=TrainConfig)
 
 
@@ -330,9 +296,6 @@ def to_config(cfg: Any) -> TrainConfig:
     if isinstance(cfg, TrainConfig):
         obj = cfg
     else:
-        from omegaconf import OmegaConf
-        from omegaconf.errors import OmegaConfBaseException
-
         try:
             if not OmegaConf.is_config(cfg):
                 cfg = OmegaConf.merge(OmegaConf.structured(TrainConfig), cfg or {})
@@ -483,8 +446,6 @@ def validate(cfg: TrainConfig) -> None:
     _choice("sampler.name", s.name, SAMPLERS)
     _number("sampler.num_clusters", s.num_clusters, 2, integer=True)
     if s.name == "caps_oracle":
-        from caps_rl.clustering.oracle import ORACLE_CLUSTERS
-
         if s.num_clusters < ORACLE_CLUSTERS:
             raise ConfigError(
                 "sampler.num_clusters",
@@ -570,24 +531,18 @@ def validate(cfg: TrainConfig) -> None:
 def sampler_has_clusters(name: str) -> bool:
     """Whether sampler ``name`` labels the buffer itself (caps*: stage I codes, endpoint / anchor:
     k-means); uniform and per do not."""
-    from caps_rl.clustering.registry import STRATEGIES
-
     return STRATEGIES[name][0] is not None
 
 
 def sampler_needs_stage1(name: str) -> bool:
     """Whether sampler ``name``'s cluster ids are stage I codes (caps and its ablations; not the
     k-means baselines, nor caps_oracle's privileged ids)."""
-    from caps_rl.clustering.registry import STRATEGIES
-
     return STRATEGIES[name][0] == "vq"
 
 
 def stage1_config(m: ModelConfig, variant: str = "caps", n_codes: int | None = None):
     """The `Stage1Config` of the shared model sizes: the encoder with hindsight futures, ``m``'s
     decoder and quantiser; ``n_codes`` overrides the VQ's code count (None: ``m.vq.n_codes``)."""
-    from caps_rl.models.planner import Stage1Config
-
     return Stage1Config.variant(
         variant,
         encoder=replace(m.encoder, use_future=True),
@@ -620,21 +575,6 @@ def check_codes(m: ModelConfig, num_clusters: int, why: str) -> None:
     }.get(m.quantizer, (m.vq.n_codes, "model.vq.n_codes", f"{m.vq.n_codes} must equal"))
     if have != num_clusters:
         raise ConfigError(key, f"{what} sampler.num_clusters={num_clusters} {why}")
-
-
-def latest_checkpoint(run_dir: str) -> str | None:
-    """The newest complete round checkpoint in ``run_dir/checkpoints`` (marker file present)."""
-    root = os.path.join(run_dir, "checkpoints")
-    if not os.path.isdir(root):
-        return None
-    done = [
-        d
-        for d in os.listdir(root)
-        if d.startswith("round_") and os.path.isfile(os.path.join(root, d, CHECKPOINT_MARKER))
-    ]
-    if not done:
-        return None
-    return os.path.join(root, max(done, key=lambda d: int(d.split("_", 1)[1])))
 
 
 def check_resume(cfg: TrainConfig) -> str | None:
@@ -673,8 +613,6 @@ def beta_at(cfg: BetaConfig, round_idx: int) -> float:
 
 def as_dict(cfg: TrainConfig) -> dict:
     """Plain nested dict (for W&B and the checkpoint)."""
-    from dataclasses import asdict
-
     return asdict(cfg)
 
 

@@ -13,9 +13,14 @@ reaches the whole process group, and the trainer, not each worker, decides how t
 from __future__ import annotations
 
 import contextlib
+import ctypes
+import multiprocessing
 import signal
+import sys
 import threading
 from collections.abc import Iterator
+
+from caps_rl.threads import one_math_thread
 
 STOP_SIGNALS = (signal.SIGTERM, signal.SIGINT)
 PR_SET_PDEATHSIG = 1  # linux/prctl.h
@@ -97,10 +102,6 @@ def die_with_parent() -> None:
     """In a worker process: be killed when the process that started it dies (Linux's
     PR_SET_PDEATHSIG), so a trainer killed with SIGKILL leaves no orphaned workers or managers.
     Elsewhere a no-op: the workers then notice the broken pipe to their parent instead."""
-    import ctypes
-    import multiprocessing
-    import sys
-
     if not sys.platform.startswith("linux") or multiprocessing.parent_process() is None:
         return  # not a worker this process started (the trainer itself, with workers=0; Ray's)
     try:
@@ -112,8 +113,6 @@ def die_with_parent() -> None:
 
 def worker_init() -> None:
     """What every worker process of a run does first: one math thread, die with the parent."""
-    from caps_rl.threads import one_math_thread
-
     die_with_parent()
     one_math_thread()
 

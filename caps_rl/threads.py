@@ -9,11 +9,11 @@ from __future__ import annotations
 import os
 import sys
 
+from threadpoolctl import threadpool_limits
+
 
 def one_math_thread() -> None:
     """Limit this process's math thread pools to one thread, without importing torch."""
-    from threadpoolctl import threadpool_limits
-
     os.environ.setdefault("OMP_NUM_THREADS", "1")  # pools loaded later (a checkpoint's torch)
     os.environ.setdefault("MKL_NUM_THREADS", "1")
     threadpool_limits(1)  # pools loaded so far (numpy's OpenBLAS), for the life of the process

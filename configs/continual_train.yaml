@@ -5,7 +5,7 @@
 #   python scripts/continual_train.py sampler.name=uniform logger.mode=disabled
 #   python scripts/continual_train.py collect.backend=ray collect.ray_address=auto
 # Re-running with the same run_dir resumes after its last complete round (resume=true insists on it).
-# The default is sized by measurement on the 2-core dev machine (issue 9: <= 5 min, >= 50 % SR on val):
+# The default is sized by measurement on the 2-core dev machine (<= 5 min, >= 50 % SR on val):
 # a small model, 8 episodes and 300 x 64 stage II draws a round, val cut to one scenario per family
 # after every round and all 110 val scenarios at the end.
 defaults:
@@ -141,7 +141,7 @@ stage2:
 eval:
   every: 1
   suite: val          # choices are made on val; quick is a subset of bench220 (the test set)
-  limit: 11           # one scenario of every family; null = all 110
+  limit: 11           # n scenarios round-robin over the families (per family): 11 = one of every family; null = all 110
   final: true         # final_suite once at the end
   final_suite: val    # bench220 only for the final tables (scripts/benchmark.py)
   final_limit: null   # cut final_suite to n scenarios (round-robin over families); null = all

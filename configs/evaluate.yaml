@@ -13,7 +13,7 @@ policy: expert            # expert | idm | constant_velocity | checkpoint (with 
 checkpoint: null
 suite: quick              # bench220 | quick | train_mix
 families: null            # e.g. [cruise,hard_brake]; null = all families of the suite
-limit: null               # first n scenarios after the family filter
+limit: null               # the first n scenarios after the family filter, in suite order (a prefix: limit=11 of bench220 is 11 cruise)
 seed: null                # train_mix only (default 0)
 episodes: null            # train_mix only (default 200)
 workers: 2

@@ -36,15 +36,15 @@ variants:
   caps_alpha1_ema: [sampler.name=caps, sampler.alpha=1.0, stage2.ema_decay=0.995]
   caps_alpha0.5_ema: [sampler.name=caps, sampler.alpha=0.5, stage2.ema_decay=0.995]
   caps_effective_number_ema: [sampler.name=caps, sampler.weighting=effective_number, stage2.ema_decay=0.995]
-  # issue 12, FSQ against the VQ: Table I's CAPS with the finite scalar quantiser (levels [4,4,4] = 64 codes)
+  # FSQ against the VQ: Table I's CAPS with the finite scalar quantiser (levels [4,4,4] = 64 codes)
   caps_fsq: [sampler.name=caps, sampler.alpha=0.5, model.quantizer=fsq]
-  # issue 12, selective capture at equal buffer size: a 3,000-sample buffer (a bench cell collects about
+  # selective capture at equal buffer size: a 3,000-sample buffer (a bench cell collects about
   # 7,200), filled by plain or selective collection, trained on with uniform or Table I's CAPS draws
   uniform_cap3k: [sampler.name=uniform, buffer.capacity=3000]
   caps_cap3k: [sampler.name=caps, sampler.alpha=0.5, buffer.capacity=3000]
   uniform_cap3k_selective: [sampler.name=uniform, buffer.capacity=3000, collect.selective.enabled=true]
   caps_cap3k_selective: [sampler.name=caps, sampler.alpha=0.5, buffer.capacity=3000, collect.selective.enabled=true]
-  # issue 9, why CAPS does not win: the same CAPS sampler on privileged clusters, one per (family,
+  # why CAPS does not win: the same CAPS sampler on privileged clusters, one per (family,
   # expert-critical frame) pair (caps_rl/clustering/oracle.py): a stage I that separated the rare
   # situations perfectly. Rare families are 7 % of a buffer; these ids raise them to 22 % of the draws
   # at alpha 0.5 and 45 % at alpha 1, where the VQ's leave them at 7 %.
@@ -66,7 +66,7 @@ variants:
   caps_cvq_expert_rvq_restart: [sampler.name=caps, sampler.alpha=0.5, model.conditional=true, model.stage1_future=expert, model.quantizer=rvq, sampler.weighting=nested, model.vq.restart=worst, model.vq.dead_after_samples=4800]
   caps_cvq_expert_restart: [sampler.name=caps, sampler.alpha=0.5, model.conditional=true, model.stage1_future=expert, model.vq.restart=worst, model.vq.dead_after_samples=4800]
   caps_oracle_alpha1: [sampler.name=caps_oracle, sampler.alpha=1.0]
-  # issue 9's open question: does a larger planner turn the oracle's trade into a gain? The bench budget
+  # an open question: does a larger planner turn the oracle's trade into a gain? The bench budget
   # with every width of the run's model doubled (129k parameters against 36k), uniform against caps_oracle
   uniform_d64: [sampler.name=uniform, model.encoder.d_model=64, model.encoder.dim_feedforward=128, model.decoder.hidden=64, model.decoder.target_hidden=64]
   caps_oracle_d64: [sampler.name=caps_oracle, sampler.alpha=0.5, model.encoder.d_model=64, model.encoder.dim_feedforward=128, model.decoder.hidden=64, model.decoder.target_hidden=64]

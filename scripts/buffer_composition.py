@@ -58,7 +58,8 @@ def main(argv: list[str]) -> list[dict]:
         parse_fit,
         run_composition,
     )
-    from caps_rl.train.stage2 import load_stage1
+    from caps_rl.models.files import load_stage1
+    from caps_rl.run.state import portable_path
 
     cfg = parse_key_values(argv, DEFAULTS, minimum={"episodes": 1, "buffers": 1})
     if cfg["data"]:
@@ -76,7 +77,7 @@ def main(argv: list[str]) -> list[dict]:
             labeller = load_stage1(cfg["labeller"]).eval() if cfg["labeller"] else None
             rows = [run_composition(r, labeller) for r in runs]
             for r in rows:
-                r["labeller"] = cfg["labeller"] or "own"
+                r["labeller"] = portable_path(cfg["labeller"]) if cfg["labeller"] else "own"
     except (CheckpointError, ValueError, OSError) as exc:
         print(f"buffer_composition.py: error: {exc}", file=sys.stderr)
         sys.exit(EXIT_BAD_INPUT)

@@ -5,7 +5,7 @@
 
 Every live cluster of the run's newest complete checkpoint (or `round`), largest first: count,
 share, sampling probability, family mix and a row of bird's-eye examples. Logic:
-caps_rl/eval/gallery.py. A bad run dir exits with status 2 and one line naming it.
+caps_rl/experiments/gallery.py. A bad run dir exits with status 2 and one line naming it.
 """
 
 from __future__ import annotations
@@ -19,7 +19,7 @@ EXIT_BAD_INPUT = 2
 
 
 def main(argv: list[str]) -> dict:
-    from caps_rl.eval.gallery import cluster_gallery
+    from caps_rl.experiments.gallery import cluster_gallery
 
     cfg = parse_key_values(argv, DEFAULTS, minimum={"round": -1, "examples": 0, "plans": 0})
     if not cfg["run_dir"]:

@@ -37,8 +37,9 @@ def bad_input(message: str) -> None:
 @hydra.main(version_base=None, config_path=CONFIG_DIR, config_name="continual_train")
 def main(cfg: DictConfig) -> None:
     from caps_rl.checkpoint import CheckpointError
+    from caps_rl.run.state import RunIOError
     from caps_rl.stops import StopRequested
-    from caps_rl.train.trainer import ContinualTrainer, RunIOError
+    from caps_rl.train.trainer import ContinualTrainer
 
     try:
         trainer = ContinualTrainer(cfg)  # a resume reads and checks all its files here

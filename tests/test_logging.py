@@ -13,7 +13,8 @@ import pytest
 import torch
 
 from caps_rl.config import ConfigError, LoggerConfig, logger_mode
-from caps_rl.logging import RunLogger, render_scene, render_scenes
+from caps_rl.logging import RunLogger
+from caps_rl.sim.render import render_scene, render_scenes
 from caps_rl.sim.scene import empty_scene
 
 WANDB = str(Path(sys.executable).with_name("wandb"))

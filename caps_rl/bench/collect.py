@@ -9,7 +9,7 @@ raw:       the simulator alone: Scenario.step x 2 per sample (one replan), drive
            a fixed plan (straight ahead at the start speed), as many samples per scenario as the
            learner's collection gave; no expert, no scene tensors, no TorchRL.
 raw_label: the same loop plus the expert's plan at every replanned state (the fixed plan's states).
-same states (the fair baseline of issue 10, what a labelled DAgger sample cannot skip): raw
+same states (the fair baseline: what a labelled DAgger sample cannot skip): raw
            stepping plus the expert's label at the very states the collection labels, bit for bit:
            expert states, the expert's label drives; learner states, the planner drives, its call
            and the scene tensors it reads not timed (`raw_rate`, tested against the collection).
@@ -31,7 +31,7 @@ backend's collectors are started and warmed up first and stay up (an idle one ho
 blocked, not spinning); a Ray collector is started, warmed up and closed for each of its turns
 (closing one ends its local Ray instance, and one instance runs at a time). Samples/s =
 samples / wall time, the median over the repeats; a ratio is the median of the per-repeat ratios
-of two cases timed in the same repeat, with their range. Goals (issue 10): expert-driven >= 0.85 x
+of two cases timed in the same repeat, with their range. Goals: expert-driven >= 0.85 x
 its same states, learner-driven >= 0.75 x its same states (1 worker), 2 workers >= 1.7 x 1, Ray >=
 0.9 x process.
 """
@@ -47,9 +47,21 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from omegaconf import OmegaConf
 
 from caps_rl.bench.timing import Stopwatch, rotation
 from caps_rl.cli import parse_key_values
+from caps_rl.config import to_config
+from caps_rl.data.collect import CollectorConfig, CollectStats, EpisodeCollector
+from caps_rl.models.planner import PLANNER_IN_KEYS, Planner, PlannerConfig
+from caps_rl.run.seeding import round_specs
+from caps_rl.sim.contract import CONTROL_STEPS_PER_REPLAN, FUTURE_STEPS, REPLAN_DT
+from caps_rl.sim.control import Tracker, plan_to_world
+from caps_rl.sim.env import OFFROAD_GRACE_S, offroad_timer
+from caps_rl.sim.expert import Expert
+from caps_rl.sim.perception import make_recorder
+from caps_rl.sim.scenarios import Scenario
+from caps_rl.sim.scene import build_scene
 
 ROOT = Path(__file__).resolve().parents[2]
 DEFAULTS = {"episodes": 24, "model": "run", "envs": 4, "ray": True, "repeats": 3, "output": ""}
@@ -67,11 +79,6 @@ def parse_args(argv: list[str]) -> dict:
 
 def planner_config(model: str, run_cfg):
     """The PlannerConfig of `model` (see the module docstring); run_cfg: the default run's yaml."""
-    from omegaconf import OmegaConf
-
-    from caps_rl.config import to_config
-    from caps_rl.models.planner import PlannerConfig
-
     if model == "run":
         model_cfg = OmegaConf.to_container(run_cfg.model, resolve=False) | {"vq": {}}
         m = to_config({"model": model_cfg}).model
@@ -101,14 +108,6 @@ def raw_rate(
     With the expert or the learner driving, an episode's control steps stop where the env's do
     (done, or off-road for the grace time).
     """
-    from caps_rl.models.planner import PLANNER_IN_KEYS
-    from caps_rl.sim.control import Tracker, plan_to_world
-    from caps_rl.sim.env import OFFROAD_GRACE_S, offroad_timer
-    from caps_rl.sim.expert import Expert
-    from caps_rl.sim.perception import make_recorder
-    from caps_rl.sim.scenarios import Scenario
-    from caps_rl.sim.scene import CONTROL_STEPS_PER_REPLAN, FUTURE_STEPS, REPLAN_DT, build_scene
-
     if driver not in DRIVERS:
         raise ValueError(f"driver={driver!r}; valid: {', '.join(DRIVERS)}")
     if driver == "expert" and not label:
@@ -163,8 +162,6 @@ def raw_rate(
 
 def collect_rate(collector, specs, planner, beta: float, ids) -> tuple[int, float, dict[int, int]]:
     """(samples, seconds, length per episode id) of one collection call."""
-    from caps_rl.data.collect import CollectStats
-
     stats = CollectStats()
     lengths = {}
     with Stopwatch() as sw:
@@ -221,12 +218,6 @@ def paired_ratio(rates: dict[str, list[float]], a: str, b: str) -> dict[str, flo
 
 
 def run(cfg: dict) -> dict:
-    from omegaconf import OmegaConf
-
-    from caps_rl.data.collect import CollectConfig, EpisodeCollector
-    from caps_rl.models.planner import Planner
-    from caps_rl.train.trainer import round_specs
-
     n = cfg["episodes"]
     run_cfg = OmegaConf.load(RUN_CONFIG)
     per_round = int(run_cfg.collect.episodes_per_round)  # the trainer's rounds of the mix
@@ -242,7 +233,7 @@ def run(cfg: dict) -> dict:
 
     def start(setting: tuple[str, int, int]) -> EpisodeCollector:
         backend, workers, k = setting
-        ccfg = CollectConfig(workers=workers, envs_per_worker=k, backend=backend, progress=False)
+        ccfg = CollectorConfig(workers=workers, envs_per_worker=k, backend=backend, progress=False)
         col = EpisodeCollector(ccfg, planner_cfg=planner.cfg)
         collect_rate(col, specs[: workers * k], planner, 0.0, ids()[: workers * k])  # workers up
         return col

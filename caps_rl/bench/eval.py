@@ -4,7 +4,7 @@ frozen neighbour search, in one run, with the per-scenario outcomes compared and
 Entry point: scripts/bench_eval.py. A planner checkpoint (default: uniform seed 0 of the `bench`
 grid, committed under results/bench) drives `per_family` scenarios of every family of `suite`,
 in one process on one thread, once per case. `today`: one scenario after another (`run_episode`)
-with highway-env's own neighbour search, what evaluation was before issue 10; `batch_K`: K
+with highway-env's own neighbour search, what evaluation was before the frozen neighbour search; `batch_K`: K
 scenarios side by side with one batched planner call per replan (`run_lockstep`; batch 1 = one by
 one), with the frozen neighbour search (caps_rl.sim.neighbours). The cases are timed interleaved,
 `repeats` times, the order rotating (caps_rl.bench.timing); figures are medians of seconds per
@@ -29,10 +29,18 @@ from collections.abc import Iterator
 from contextlib import contextmanager, nullcontext
 from pathlib import Path
 
+import torch
+
 from caps_rl.bench.report import machine_info, markdown_table
 from caps_rl.bench.timing import interleaved, ratio, summary
 from caps_rl.cli import parse_families, parse_key_values
+from caps_rl.eval.closed_loop import run_suite
 from caps_rl.eval.metrics import OUTCOME_KEYS
+from caps_rl.eval.policies import PlannerDriver
+from caps_rl.eval.report import select_specs
+from caps_rl.eval.rollout import EpisodeRun
+from caps_rl.sim.neighbours import highway_env_search
+from caps_rl.sim.scenarios import Scenario
 
 ROOT = Path(__file__).resolve().parents[2]
 DEFAULTS = {
@@ -44,7 +52,7 @@ DEFAULTS = {
     "repeats": 2,
     "output": "",
 }
-GOAL_SPEEDUP = 3.0  # issue 10: bench220 with the planner, new / today's
+GOAL_SPEEDUP = 3.0  # bench220 with the planner, new / today's
 COMPONENTS = ("simulation", "scene", "planner", "record")
 TODAY = "today"  # batch 1 with highway-env's neighbour search
 
@@ -69,8 +77,6 @@ def parse_args(argv: list[str]) -> dict:
 def bench_specs(suite_name: str, per_family: int, families=None) -> list:
     """The first `per_family` scenarios of each of `families` (default all) in the suite, in the
     suite's order."""
-    from caps_rl.eval.report import select_specs
-
     try:
         specs = select_specs(suite_name, families)
     except ValueError as exc:
@@ -86,9 +92,6 @@ def bench_specs(suite_name: str, per_family: int, families=None) -> list:
 
 def run_case(specs: list, checkpoint: str, batch: int, today: bool = False) -> list[dict]:
     """The rows of one pass over `specs`, in this process (`today`: highway-env's search)."""
-    from caps_rl.eval.closed_loop import run_suite
-    from caps_rl.sim.neighbours import highway_env_search
-
     with highway_env_search() if today else nullcontext():
         return run_suite(
             specs,
@@ -121,10 +124,6 @@ def outcome_changes(base: list[dict], rows: list[dict]) -> list[dict]:
 def component_clock() -> Iterator[dict[str, float]]:
     """Thread-CPU seconds spent in each of COMPONENTS while the block runs (patched methods,
     restored on exit). Only for the in-process, one-thread passes of this benchmark."""
-    from caps_rl.eval.closed_loop import EpisodeRun
-    from caps_rl.eval.policies import PlannerDriver
-    from caps_rl.sim.scenarios import Scenario
-
     targets = {
         "simulation": (Scenario, "step"),
         "scene": (PlannerDriver, "scene"),
@@ -173,8 +172,6 @@ def split(specs: list, checkpoint: str, batch: int, today: bool) -> dict[str, fl
 
 
 def run(cfg: dict) -> dict:
-    import torch
-
     torch.set_num_threads(1)  # what a spawn eval worker uses (caps_rl.threads)
     specs = bench_specs(cfg["suite"], cfg["per_family"], cfg["families"])
     plan = {TODAY: (1, True)} | {f"batch_{b}": (b, False) for b in cfg["batches"]}

@@ -21,11 +21,12 @@ import numpy as np
 from caps_rl.bench.expert import parse_args
 from caps_rl.bench.report import markdown_table
 from caps_rl.bench.timing import Stopwatch
+from caps_rl.sim.contract import CONTROL_STEPS_PER_REPLAN
 from caps_rl.sim.control import Tracker, plan_to_world
 from caps_rl.sim.expert import Expert
 from caps_rl.sim.perception import NoiseParams, PerceptionRecorder, hindsight_view
 from caps_rl.sim.scenarios import Scenario, ScenarioSpec
-from caps_rl.sim.scene import CONTROL_STEPS_PER_REPLAN, SceneRecorder, build_scene
+from caps_rl.sim.scene import SceneRecorder, build_scene
 
 __all__ = ["bench_episode", "format_lines", "parse_args", "run"]
 

@@ -9,6 +9,8 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+import torch
+
 
 def markdown_table(header: Sequence[str], rows: Sequence[Sequence[Any]], numeric=None) -> str:
     """A markdown table; columns in `numeric` (indices; default all but the first) right-aligned."""
@@ -31,8 +33,6 @@ def write_json(path: str | os.PathLike, result: Any) -> Path:
 
 def machine_info(**extra: Any) -> dict[str, Any]:
     """Threads, CPUs, load average and peak memory of this process (the context of a figure)."""
-    import torch
-
     return {
         "torch_threads": torch.get_num_threads(),
         "cpus": os.cpu_count(),

@@ -10,17 +10,27 @@ Entry point: scripts/bench_sampler.py (config: configs/benchmark.yaml).
 from __future__ import annotations
 
 import shutil
+import subprocess
 import sys
 import tempfile
+import warnings
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
+from tensordict import TensorDict
+from torchrl.data import (
+    LazyTensorStorage,
+    PrioritizedSampler,
+    RandomSampler,
+    TensorDictReplayBuffer,
+)
 
 from caps_rl.bench.report import machine_info, markdown_table
 from caps_rl.bench.timing import CLOCKS, interleaved, ratio, summary
+from caps_rl.data.sampler import CAPSPrioritizedSampler
 
 SAMPLERS = ("random", "per", "caps")
 # (figure, ratio limit vs RandomSampler, ratio limit vs PER): the issue's must-show goals
@@ -56,8 +66,6 @@ def _zipf_ids(n: int, clusters: int, zipf: float, gen: torch.Generator) -> torch
 
 
 def _make_data(n: int, cfg: Mapping, gen: torch.Generator):
-    from tensordict import TensorDict
-
     return TensorDict(
         {
             "obs": torch.randn(n, 8, generator=gen),
@@ -70,16 +78,7 @@ def _make_data(n: int, cfg: Mapping, gen: torch.Generator):
 
 
 def _make_buffers(cfg: Mapping, data) -> dict[str, Any]:
-    import warnings
-
-    from torchrl.data import (
-        LazyTensorStorage,
-        PrioritizedSampler,
-        RandomSampler,
-        TensorDictReplayBuffer,
-    )
-
-    from caps_rl.data.sampler import CAPSPrioritizedSampler
+    pass
 
     n = cfg["items"]
     samplers = {
@@ -145,8 +144,6 @@ print(rss() - before)
 
 def _per_rss_probe(n: int) -> float | None:
     """Resident bytes per item of a fresh PrioritizedSampler (C++ trees), in a clean process."""
-    import subprocess
-
     try:
         out = subprocess.run(
             [sys.executable, "-c", _PROBE, str(n)],
@@ -162,7 +159,6 @@ def _per_rss_probe(n: int) -> float | None:
 
 def run(cfg: Mapping) -> dict[str, Any]:
     """Runs every figure and returns the results dict (the JSON written by main)."""
-
     cfg = dict(cfg)
     n, batch = int(cfg["items"]), int(cfg["batch"])
     if n < max(cfg["write"], cfg["update"], batch):

@@ -30,19 +30,24 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from omegaconf import OmegaConf
 
 from caps_rl.bench.report import machine_info, markdown_table
 from caps_rl.bench.timing import ratio
+from caps_rl.bench.train_worker import RESULT_PREFIX
 from caps_rl.cli import parse_key_values
+from caps_rl.data.buffer import is_buffer_dir, save_buffer
+from caps_rl.data.dataset import load_dataset
+from caps_rl.train.offline import collect_dataset
 
 ROOT = Path(__file__).resolve().parents[2]
 WORKER = Path(__file__).with_name("train_worker.py")
 RUN_CONFIG = ROOT / "configs" / "continual_train.yaml"
-BASE_COMMIT = "5fb5807"  # main when this benchmark was written: "today's code" of issue 10
+BASE_COMMIT = "5fb5807"  # main when this benchmark was written: "today's code" of the speed goal
 TREES = ("old", "new")
 MODELS = ("run", "full")
 STAGES = ("stage2", "stage1")
-GOAL_SPEEDUP = 3.0  # stage I and stage II samples/s, new / old (issue 10)
+GOAL_SPEEDUP = 3.0  # stage I and stage II samples/s, new / old
 GOAL_RELABEL_SAMPLES_PER_S = 3000.0
 WORKER_TIMEOUT_S = 1800
 DEFAULTS = {
@@ -104,7 +109,6 @@ def model_spec(name: str) -> dict:
     """The `model:` mapping of a size (see the module docstring), as `to_config` reads it."""
     if name == "full":
         return {}
-    from omegaconf import OmegaConf
 
     run_cfg = OmegaConf.load(RUN_CONFIG)
     return OmegaConf.to_container(run_cfg, resolve=True)["model"]
@@ -113,13 +117,8 @@ def model_spec(name: str) -> dict:
 def ensure_data(path: str, episodes: int) -> Path:
     """The scene buffer at `path` (one buffer directory, which the base commit's `load_buffer` also
     reads), made from a dataset of expert-driven train_mix episodes collected next to it if absent."""
-    from caps_rl.data.buffer import is_buffer_dir, save_buffer
-    from caps_rl.data.dataset import load_dataset
-
     out = Path(path)
     if not is_buffer_dir(out):
-        from caps_rl.train.offline import collect_dataset
-
         source = out.with_name(out.name + ".dataset")
         print(f"bench_train: collecting {episodes} episodes into {source}", file=sys.stderr)
         collect_dataset(
@@ -155,8 +154,6 @@ def base_tree(cfg: dict) -> Path:
 
 def run_worker(tree: Path, spec: dict) -> dict:
     """One `train_worker.py` process against the `caps_rl` of `tree`; its JSON result."""
-    from caps_rl.bench.train_worker import RESULT_PREFIX
-
     boot = f"import runpy; runpy.run_path({str(WORKER)!r}, run_name='__main__')"
     env = {**os.environ, "PYTHONPATH": str(tree)}
     proc = subprocess.run(

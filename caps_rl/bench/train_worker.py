@@ -20,6 +20,17 @@ import json
 import sys
 import tempfile
 import time
+from dataclasses import fields, replace
+
+import torch
+
+from caps_rl.config import ModelConfig, to_config
+from caps_rl.data.buffer import load_buffer
+from caps_rl.models.planner import Planner, PlannerConfig, Stage1Config, Stage1Model
+from caps_rl.models.vq import VQConfig
+from caps_rl.train.losses import PLANNER_KEYS, STAGE1_KEYS
+from caps_rl.train.stage1 import relabel, run_stage1
+from caps_rl.train.stage2 import run_stage2
 
 RESULT_PREFIX = "BENCH_TRAIN_RESULT "
 WARMUP_STEPS = 3  # untimed steps first: lazy inits, allocator warm-up
@@ -34,12 +45,6 @@ ADDED_KEYS = (
 
 
 def _configs(spec: dict):
-    from dataclasses import fields, replace
-
-    from caps_rl.config import ModelConfig, to_config
-    from caps_rl.models.planner import PlannerConfig, Stage1Config
-    from caps_rl.models.vq import VQConfig
-
     model = dict(spec["model"])
     known = {f.name for f in fields(ModelConfig)}
     if "quantizer" not in known:  # the old side of a run: a tree from before FSQ, so the VQ
@@ -78,9 +83,7 @@ def _configs(spec: dict):
 
 
 def _build(stage: str, spec: dict):
-    import torch
-
-    from caps_rl.models.planner import Planner, Stage1Model
+    pass
 
     planner_cfg, stage1_cfg = _configs(spec)
     torch.manual_seed(spec["seed"])
@@ -89,8 +92,6 @@ def _build(stage: str, spec: dict):
 
 def _eval_loss(model, rb, keys, n: int, batch: int, device) -> float:
     """Mean training loss over the first n stored samples (planner: imitation; stage I: total)."""
-    import torch
-
     model.eval()
     total = 0.0
     with torch.no_grad():
@@ -110,13 +111,6 @@ def _clocked(fn):
 
 
 def measure(spec: dict) -> dict:
-    import torch
-
-    from caps_rl.data.buffer import load_buffer
-    from caps_rl.train.losses import PLANNER_KEYS, STAGE1_KEYS
-    from caps_rl.train.stage1 import relabel, run_stage1
-    from caps_rl.train.stage2 import run_stage2
-
     torch.set_num_threads(int(spec["threads"]))
     device = torch.device(spec["device"])
     out: dict = {"torch_threads": torch.get_num_threads()}

@@ -23,6 +23,8 @@ import math
 import torch
 from torch import Tensor
 
+from caps_rl.sim.scenarios import FAMILIES, RARE_FAMILIES
+
 ALPHAS = (0.0, 0.5, 1.0)
 
 
@@ -74,8 +76,6 @@ def cluster_diagnostics(
 
     nested_inner: the draws of the sampler's ``weighting="nested"`` (ids ``o * nested_inner + i``:
     an outer cluster drawn ~ n_o ** (1 - alpha), an inner one within it ~ n_oi ** (1 - alpha))."""
-    from caps_rl.sim.scenarios import FAMILIES, RARE_FAMILIES
-
     ids = torch.as_tensor(ids).long().reshape(-1)
     family = torch.as_tensor(family).long().reshape(-1)
     critical = torch.as_tensor(critical).long().reshape(-1).clamp(0, 1)

@@ -28,7 +28,9 @@ from tensordict import TensorDictBase
 from torchrl.data import RandomSampler
 from torchrl.data.replay_buffers.samplers import Sampler
 
+from caps_rl.clustering.caps import VQClusterer
 from caps_rl.clustering.kmeans import KMeansClusterer
+from caps_rl.clustering.oracle import OracleClusterer
 from caps_rl.clustering.per import (
     PER_ALPHA,
     PER_BETA,
@@ -36,20 +38,22 @@ from caps_rl.clustering.per import (
     make_per_sampler,
     update_loss_priority,
 )
+from caps_rl.data.buffer import reassign_clusters, stored_column
+from caps_rl.data.sampler import CAPSPrioritizedSampler
+from caps_rl.sim.contract import UNLABELLED
 
-UNLABELLED = -1
 # name -> (labels, stage I variant or k-means kind)
 STRATEGIES: dict[str, tuple[str | None, str | None]] = {
     "caps": ("vq", "caps"),
     "caps_no_agents": ("vq", "no_agents"),
     "caps_no_agents_map": ("vq", "no_agents_map"),
+    "caps_oracle": ("oracle", "family_critical"),
+    "uniform": (None, None),
     "endpoint": ("kmeans", "endpoint"),
     "anchor": ("kmeans", "anchor"),
-    "caps_oracle": ("oracle", "family_critical"),
     "per": (None, None),
-    "uniform": (None, None),
 }
-NAMES = tuple(STRATEGIES)
+NAMES = tuple(STRATEGIES)  # the sampler names (sampler.name), in the order errors list them
 
 
 def label_stats(ids: torch.Tensor, num_clusters: int) -> dict[str, float]:
@@ -102,8 +106,6 @@ class SamplingStrategy:
         vq: labels from `stage1_model` (required); kmeans: k-means re-fitted on the stored plans;
         otherwise nothing to do. Returns label statistics for logging.
         """
-        from caps_rl.data.buffer import reassign_clusters, stored_column
-
         if self.labels is None or len(rb) == 0:
             return {}
         if self.labels == "vq":
@@ -111,12 +113,9 @@ class SamplingStrategy:
                 raise ValueError(
                     f"sampler={self.name!r} re-clusters with a stage I model: pass stage1_model"
                 )
-            from caps_rl.clustering.caps import VQClusterer
 
             self.clusterer = VQClusterer(stage1_model, batch_size=batch_size)
         elif self.labels == "oracle":
-            from caps_rl.clustering.oracle import OracleClusterer
-
             self.clusterer = OracleClusterer(self.num_clusters)
         else:
             plans = stored_column(rb, "expert_plan")
@@ -150,12 +149,8 @@ class SamplingStrategy:
             self.clusterer = KMeansClusterer(self.variant, self.num_clusters, self.seed)
             self.clusterer.load_state_dict(state["kmeans"])
         elif self.labels == "oracle":
-            from caps_rl.clustering.oracle import OracleClusterer
-
             self.clusterer = OracleClusterer(self.num_clusters)
         elif self.labels == "vq" and stage1_model is not None:
-            from caps_rl.clustering.caps import VQClusterer
-
             self.clusterer = VQClusterer(stage1_model)
 
 
@@ -189,12 +184,8 @@ def make_sampler(
         raise ValueError(f"num_clusters must be a positive int, got {num_clusters!r}")
     labels, variant = STRATEGIES[name]
     if labels == "oracle":
-        from caps_rl.clustering.oracle import OracleClusterer
-
         OracleClusterer(num_clusters)  # enough clusters for every (family, critical) pair
     if labels is not None:
-        from caps_rl.data.sampler import CAPSPrioritizedSampler
-
         sampler = CAPSPrioritizedSampler(
             capacity,
             num_clusters=num_clusters,

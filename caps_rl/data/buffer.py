@@ -31,6 +31,7 @@ import torch
 from tensordict import TensorDictBase
 from torchrl.data import LazyMemmapStorage, RandomSampler, TensorDictReplayBuffer
 from torchrl.data.replay_buffers.samplers import Sampler
+from tqdm import tqdm
 
 from caps_rl.checkpoint import CheckpointError, load_json, load_tensordict, reading
 
@@ -157,7 +158,6 @@ def reassign_clusters(
     keys = keys if keys is not None else getattr(assign, "keys", None)
     n = len(rb)
     ids = torch.empty(n, dtype=torch.int16)
-    from tqdm import tqdm
 
     with tqdm(
         total=n, desc="cluster ids", unit="smp", disable=not progress, dynamic_ncols=True

@@ -45,6 +45,7 @@ every worker idled for two whole batches, jobs never seen are dropped too: a col
 from __future__ import annotations
 
 import functools
+import multiprocessing
 import queue as queue_lib
 import sys
 import time
@@ -52,22 +53,27 @@ import traceback
 import warnings
 from collections.abc import Iterator, Sequence
 from dataclasses import asdict, dataclass, field
+from multiprocessing.managers import SyncManager
 from typing import Any
 
 import numpy as np
 import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
-from torchrl.collectors import MultiAsyncCollector
+from torchrl.collectors import Collector, MultiAsyncCollector, MultiSyncCollector
+from torchrl.collectors.distributed import RayCollector
 from torchrl.data import Categorical, Unbounded
 from torchrl.envs import SerialEnv
+from tqdm import tqdm
 
-from caps_rl.config import BACKENDS, DEVICES, is_device  # one list of each, the config's
+from caps_rl.device import DEVICES, is_device
 from caps_rl.models.planner import PLANNER_IN_KEYS, Planner
+from caps_rl.sim.contract import HINDSIGHT_KEY, SCENE_KEYS
 from caps_rl.sim.env import DrivingEnv
-from caps_rl.sim.scene import HINDSIGHT_KEY, SCENE_KEYS, fill_hindsight
+from caps_rl.sim.scene import fill_hindsight
 from caps_rl.stops import children_ignore_sigint, die_with_parent, worker_init
 
+BACKENDS = ("process", "ray")  # how the collection workers run: processes or Ray actors
 DRAIN_EPISODE = -1  # meta.episode of the frames an idle worker produces (discarded)
 DRAIN_SLEEP_S = 0.05  # [s] an idle worker sleeps this long per frame instead of spinning
 EXPERT_KEY = "expert_driven"  # per-sample flag: the expert drove this episode (DAgger draw)
@@ -538,8 +544,9 @@ class CollectStats:
 
 
 @dataclass
-class CollectConfig:
-    """How to collect: workers, backend, DAgger beta."""
+class CollectorConfig:
+    """How an `EpisodeCollector` collects: workers, backend, DAgger beta (a continual run fills it
+    from its ``collect`` group, ``caps_rl.config.CollectConfig``, and the round's beta)."""
 
     workers: int = 2  # worker processes; 0 = the env runs in this process
     backend: str = "process"  # process | ray
@@ -614,11 +621,11 @@ class EpisodeCollector:
 
     def __init__(
         self,
-        cfg: CollectConfig | None = None,
+        cfg: CollectorConfig | None = None,
         planner_cfg: Any | None = None,
         env_kwargs: dict | None = None,
     ):
-        self.cfg = cfg or CollectConfig()
+        self.cfg = cfg or CollectorConfig()
         self.planner_cfg = planner_cfg
         self.env_kwargs = dict(env_kwargs or {})
         if self.cfg.max_episode_s is not None:
@@ -672,9 +679,6 @@ class EpisodeCollector:
             elif self.cfg.workers == 0:
                 self._jobs, self._weights = queue_lib.Queue(), {}
             else:
-                import multiprocessing
-                from multiprocessing.managers import SyncManager
-
                 with children_ignore_sigint():  # the trainer decides how a Ctrl-C stops
                     manager = SyncManager(ctx=multiprocessing.get_context("spawn"))
                     # kept only once started: a manager that failed to start has no shutdown(),
@@ -706,15 +710,11 @@ class EpisodeCollector:
         self._iter = iter(self._collector)
 
     def _build_collector(self) -> None:
-        from torchrl.collectors import Collector, MultiSyncCollector
-
         cfg = self.cfg
         n = max(cfg.workers, 1)
         k = cfg.envs_per_worker
         opts = dict(total_frames=-1, auto_register_policy_transforms=False)
         if cfg.backend == "ray":
-            from torchrl.collectors.distributed import RayCollector
-
             jobs, weights = self._shared()
             env_fns = [
                 functools.partial(make_worker_env, jobs, worker=w, envs=k, **self.env_kwargs)
@@ -819,7 +819,6 @@ class EpisodeCollector:
             e: Job(e, s, expert_drives(e, beta, cfg.seed), version)
             for e, s in zip(ids, specs, strict=True)
         }
-        from tqdm import tqdm
 
         bar = tqdm(
             total=len(todo), desc="collect", unit="ep", disable=not cfg.progress, dynamic_ncols=True
@@ -933,7 +932,7 @@ def iter_episodes(
     specs: Sequence[Any],
     *,
     planner=None,
-    cfg: CollectConfig | None = None,
+    cfg: CollectorConfig | None = None,
     episode_ids: Sequence[int] | None = None,
     stats: CollectStats | None = None,
     env_kwargs: dict | None = None,
@@ -949,7 +948,7 @@ def iter_episodes(
 def collect_episodes(
     specs: Sequence[Any],
     *,
-    cfg: CollectConfig | None = None,
+    cfg: CollectorConfig | None = None,
     planner=None,
     episode_ids: Sequence[int] | None = None,
     env_kwargs: dict | None = None,
@@ -967,7 +966,7 @@ def collect_episodes(
 
 __all__ = [
     "BACKENDS",
-    "CollectConfig",
+    "CollectorConfig",
     "CollectEnv",
     "CollectStats",
     "EXPERT_KEY",

@@ -35,6 +35,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import highway_env
 import torch
 from tensordict import TensorDictBase
 from torchrl.data import TensorDictReplayBuffer
@@ -51,6 +52,8 @@ from caps_rl.data.buffer import (
     read_manifest,
     save_buffer,
 )
+from caps_rl.data.collect import CollectStats, EpisodeCollector
+from caps_rl.sim.scenarios import FAMILIES, RARE_FAMILIES
 
 DATASET_KIND = "caps-rl-dataset"
 FORMAT = 1
@@ -87,8 +90,6 @@ class Shard:
 def simulation_id() -> dict:
     """What made the samples: the repo commit (and whether the tree was dirty), a hash of the
     simulation's sources (``caps_rl/sim``) and highway-env's version. A resume must match ``sha``."""
-    import highway_env
-
     digest = hashlib.sha256()
     for path in sorted(SIM_DIR.glob("*.py")):
         digest.update(path.name.encode())
@@ -155,8 +156,6 @@ def dataset_info(path: str | os.PathLike, episodes: int | None = None) -> dict:
     """The manifest figures of the dataset's first ``episodes`` episodes (None: all it holds):
     episodes and samples (in total and per family), rare episodes per family, critical samples,
     bytes and build seconds (a partial last shard counts whole for bytes and seconds)."""
-    from caps_rl.sim.scenarios import RARE_FAMILIES
-
     manifest = read_dataset(path)
     shards = _shards(manifest)
     held = shards[-1].stop if shards else 0
@@ -197,8 +196,6 @@ def _info(manifest, used, n, families, critical, rare_families) -> dict:
 
 def _family_counts(samples: TensorDictBase) -> dict[str, list[int]]:
     """family -> [episodes, samples] of a set of samples (``meta.family``, ``meta.episode``)."""
-    from caps_rl.sim.scenarios import FAMILIES
-
     fam, ep = samples["meta", "family"].long(), samples["meta", "episode"].long()
     out = {}
     for i, f in enumerate(FAMILIES):
@@ -209,8 +206,6 @@ def _family_counts(samples: TensorDictBase) -> dict[str, list[int]]:
 
 
 def _info_from_samples(path, manifest, used, n) -> dict:
-    from caps_rl.sim.scenarios import RARE_FAMILIES
-
     families: dict[str, list[int]] = {}
     critical = 0
     for s in used:
@@ -331,12 +326,10 @@ def build_dataset(
     """Collect ``specs`` (episode id = position) into the dataset directory ``out``, shard by
     shard; continue a partial build with the same ``key`` and simulation. Returns the summary.
 
-    collect_cfg: a ``CollectConfig`` (beta 1: the expert drives every episode).
+    collect_cfg: a ``CollectorConfig`` (beta 1: the expert drives every episode).
     max_samples: stop with an error once the dataset would exceed this many samples.
     Raises ValueError (naming ``output``) for a directory that holds something else.
     """
-    from caps_rl.data.collect import EpisodeCollector
-
     out = Path(out).absolute()
     sim = simulation_id()
     shards: list[Shard] = []
@@ -431,8 +424,6 @@ def build_dataset(
 
 def _collect_shard(collector, specs, index: int, start: int, stop: int, out: Path) -> Shard:
     """Collect episodes [start, stop), retrying those that lost frames; save them as one buffer."""
-    from caps_rl.data.collect import CollectStats
-
     t0 = time.perf_counter()
     kept: dict[int, TensorDictBase] = {}
     dropped: dict[str, str] = {}

@@ -58,9 +58,10 @@ from tensordict import is_tensor_collection
 from torchrl.data.replay_buffers.samplers import Sampler
 from torchrl.data.replay_buffers.storages import Storage
 
+from caps_rl.sim.contract import UNLABELLED  # the sample contract's
+
 __all__ = ["CAPSPrioritizedSampler", "UNLABELLED", "WEIGHTINGS", "MAX_CLUSTERS"]
 
-UNLABELLED = -1  # cluster id of a sample not yet clustered
 WEIGHTINGS = ("inverse", "effective_number", "nested")
 UNLABELLED_MODES = ("cluster", "max")
 MAX_CLUSTERS = 32765  # int16 codes hold cluster_id + 2 <= 32766

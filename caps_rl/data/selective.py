@@ -1,4 +1,4 @@
-"""Selective capture at collection time (``collect.selective``, issue 12).
+"""Selective capture at collection time (``collect.selective``).
 
 A new sample of cluster ``c`` enters the buffer with probability
 
@@ -29,7 +29,8 @@ import numpy as np
 import torch
 from torch import Tensor
 
-UNLABELLED = -1
+from caps_rl.sim.scene import rare_family_ids
+
 CAPTURE_STREAM = 0x5E1EC7  # the keep/drop draws' own stream in the run's seed sequence
 
 
@@ -82,8 +83,6 @@ def buffer_composition(ids: Tensor, families: Tensor | None = None) -> dict[str,
         entropy = max(0.0, float(-(p * p.log()).sum()))  # not -0.0 for one cluster
         out.update(cluster_entropy=entropy, cluster_perplexity=math.exp(entropy))
     if families is not None and torch.as_tensor(families).numel():
-        from caps_rl.train.losses import rare_family_ids
-
         fam = torch.as_tensor(families).long().reshape(-1)
         out["rare_share"] = float(torch.isin(fam, rare_family_ids()).double().mean())
     return out

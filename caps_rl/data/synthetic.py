@@ -10,10 +10,14 @@ from __future__ import annotations
 import torch
 from tensordict import TensorDict
 
+from caps_rl.models.decoder import DecoderConfig
+from caps_rl.models.encoder import EncoderConfig
+from caps_rl.models.fsq import FSQConfig
+from caps_rl.models.planner import PlannerConfig, Stage1Config
+from caps_rl.models.vq import VQConfig
+from caps_rl.sim.contract import FUTURE_STEPS, N_POINTS, PAST_STEPS, REPLAN_DT
 from caps_rl.sim.scenarios import FAMILIES
-from caps_rl.sim.scene import FUTURE_STEPS, N_POINTS, PAST_STEPS, empty_scene
-
-DT = 0.2  # [s]
+from caps_rl.sim.scene import empty_scene
 
 
 def synthetic_scenes(n: int, seed: int = 0) -> TensorDict:
@@ -29,9 +33,9 @@ def synthetic_scenes(n: int, seed: int = 0) -> TensorDict:
     lane = (
         torch.randint(-1, 2, (n,), generator=g).float() * 4.0 * (torch.rand(n, generator=g) < 0.3)
     )
-    t_f = DT * torch.arange(1, FUTURE_STEPS + 1)
+    t_f = REPLAN_DT * torch.arange(1, FUTURE_STEPS + 1)
     speed = (v[:, None] + a[:, None] * t_f).clamp_min(0.0)
-    x = torch.cumsum(speed * DT, 1)
+    x = torch.cumsum(speed * REPLAN_DT, 1)
     y = lane[:, None] * torch.clamp(t_f / 2.0, max=1.0)
     heading = torch.atan2(
         torch.diff(y, prepend=torch.zeros(n, 1)), torch.diff(x, prepend=torch.zeros(n, 1))
@@ -40,7 +44,7 @@ def synthetic_scenes(n: int, seed: int = 0) -> TensorDict:
     td["expert_plan"] = plan
     td["ego_future"] = plan
     td["ego_future_mask"] = torch.ones(n, FUTURE_STEPS, dtype=torch.bool)
-    t_p = DT * (torch.arange(PAST_STEPS) - (PAST_STEPS - 1))
+    t_p = REPLAN_DT * (torch.arange(PAST_STEPS) - (PAST_STEPS - 1))
     ego_past = torch.zeros(n, PAST_STEPS, 7)
     ego_past[..., 0] = v[:, None] * t_p
     ego_past[..., 2] = 1.0
@@ -95,10 +99,6 @@ TINY_DECODER = dict(hidden=32, target_hidden=32, n_top_targets=4)
 
 
 def tiny_planner_config():
-    from caps_rl.models.decoder import DecoderConfig
-    from caps_rl.models.encoder import EncoderConfig
-    from caps_rl.models.planner import PlannerConfig
-
     return PlannerConfig(
         encoder=EncoderConfig(**TINY_ENCODER), decoder=DecoderConfig(**TINY_DECODER)
     )
@@ -106,12 +106,6 @@ def tiny_planner_config():
 
 def tiny_stage1_config(variant: str = "caps", n_codes: int = 8, fsq_levels=None):
     """A tiny stage I config; ``fsq_levels`` (e.g. ``(2, 4)``) switches the quantiser to FSQ."""
-    from caps_rl.models.decoder import DecoderConfig
-    from caps_rl.models.encoder import EncoderConfig
-    from caps_rl.models.fsq import FSQConfig
-    from caps_rl.models.planner import Stage1Config
-    from caps_rl.models.vq import VQConfig
-
     fsq = (
         {}
         if fsq_levels is None

@@ -8,9 +8,14 @@ from __future__ import annotations
 
 import os
 from collections.abc import Sequence
-from dataclasses import dataclass, field, fields
+from dataclasses import asdict, dataclass, field, fields, is_dataclass
 
-from caps_rl.sim.perception import PERCEPTIONS, NoiseParams
+from hydra.core.config_store import ConfigStore
+from omegaconf import OmegaConf
+
+from caps_rl.eval.policies import POLICIES, check_policy
+from caps_rl.sim.perception import PERCEPTIONS, NoiseParams, noise_params
+from caps_rl.sim.scenarios import FAMILIES, SUITES
 
 SCHEMA_NAME = "evaluate_schema"
 TRAIN_MIX_SEED = 0  # default seed of suite=train_mix
@@ -18,8 +23,9 @@ TRAIN_MIX_EPISODES = 200  # default size of suite=train_mix
 
 
 @dataclass
-class EvalConfig:
-    """What to evaluate, on what, and where the results go."""
+class EvaluateConfig:
+    """What scripts/evaluate.py evaluates, on what, and where the results go (the continual run's
+    own evaluations are ``caps_rl.config.EvalConfig``, its ``eval`` group)."""
 
     policy: str = "expert"  # expert | idm | constant_velocity | checkpoint
     checkpoint: str | None = None  # path, for policy=checkpoint
@@ -56,12 +62,12 @@ _FLAGS_WITH_VALUE = {
 
 
 def unknown_override_keys(argv: Sequence[str]) -> list[str]:
-    """Top-level keys of ``key=value`` overrides in ``argv`` that EvalConfig does not have.
+    """Top-level keys of ``key=value`` overrides in ``argv`` that EvaluateConfig does not have.
 
     Hydra already refuses them, but without saying which keys exist; the script checks first.
     ``hydra.*`` overrides and command-line flags are left to Hydra.
     """
-    valid = {f.name for f in fields(EvalConfig)}
+    valid = {f.name for f in fields(EvaluateConfig)}
     bad, skip = [], False
     for arg in argv:
         if skip:
@@ -81,39 +87,25 @@ def unknown_override_keys(argv: Sequence[str]) -> list[str]:
 
 
 def valid_keys() -> list[str]:
-    return [f.name for f in fields(EvalConfig)]
+    return [f.name for f in fields(EvaluateConfig)]
 
 
 def register() -> None:
     """Put the schema in Hydra's ConfigStore (idempotent)."""
-    from hydra.core.config_store import ConfigStore
-
-    ConfigStore.instance().store(name=SCHEMA_NAME, node=EvalConfig)
+    ConfigStore.instance().store(name=SCHEMA_NAME, node=EvaluateConfig)
 
 
 def noise_of(cfg) -> NoiseParams:
     """cfg.noise as NoiseParams (from a config node, a mapping or itself); ValueError naming a bad
     parameter ("NoiseParams.<key> must be ..., got <value>")."""
-    from dataclasses import asdict, is_dataclass
-
-    from caps_rl.sim.perception import noise_params
-
     noise = cfg.noise
-    try:
-        from omegaconf import OmegaConf
-
-        if OmegaConf.is_config(noise):
-            noise = OmegaConf.to_container(noise, resolve=True)
-    except ImportError:  # pragma: no cover
-        pass
+    if OmegaConf.is_config(noise):
+        noise = OmegaConf.to_container(noise, resolve=True)
     return noise_params(asdict(noise) if is_dataclass(noise) else noise)
 
 
 def validate(cfg) -> None:
     """ValueError naming the first bad value and the valid ones."""
-    from caps_rl.eval.policies import POLICIES, check_policy
-    from caps_rl.sim.scenarios import FAMILIES, SUITES
-
     check_policy(cfg.policy)
     if cfg.policy == "checkpoint" and not cfg.checkpoint:
         raise ValueError("policy=checkpoint needs checkpoint=PATH (a trained planner checkpoint)")

@@ -1,4 +1,4 @@
-"""Bench2Drive-style closed-loop metrics (DESIGN section 6) as pure functions of an ``EpisodeLog``.
+"""Bench2Drive-style closed-loop metrics (docs/design.md, "Metrics") as pure functions of an ``EpisodeLog``.
 
 Per scenario: route completion RC, infraction penalty IP, driving score DS = RC x IP, success,
 completion time, min time-to-collision, comfort and efficiency. Per suite: the same aggregated
@@ -14,7 +14,7 @@ from dataclasses import dataclass, field, fields
 
 import numpy as np
 
-DT = 0.1  # [s] control step of the logs (highway-env simulation/policy frequency 10 Hz)
+from caps_rl.sim.contract import DT
 
 # Infraction penalties (Bench2Drive / CARLA leaderboard coefficients)
 PENALTY_VEHICLE_COLLISION = 0.60  # [-] per collision with another vehicle

@@ -19,13 +19,21 @@ from collections.abc import Callable, Mapping
 from typing import TYPE_CHECKING, Any, Protocol, runtime_checkable
 
 import numpy as np
+import torch
+from highway_env.vehicle.behavior import IDMVehicle
 
+from caps_rl.checkpoint import check_file
+from caps_rl.models.files import load_planner
+from caps_rl.models.planner import PLANNER_IN_KEYS
+from caps_rl.sim.contract import DT
 from caps_rl.sim.control import ACCEL_RANGE, STEER_MAX, Tracker, plan_to_world, world_to_ego
+from caps_rl.sim.expert import Expert
+from caps_rl.sim.perception import make_recorder, noise_params
+from caps_rl.sim.scene import build_scene
 
 if TYPE_CHECKING:  # pragma: no cover
     from caps_rl.sim.scenarios import Scenario
 
-DT = 0.1  # [s] control step
 REPLAN_EVERY = 2  # [control steps] 0.2 s between plans (5 Hz)
 PLAN_STEPS = 15  # [-] waypoints per plan
 PLAN_DT = 0.2  # [s] spacing of plan waypoints
@@ -116,8 +124,6 @@ class ExpertDriver(PlanDriver):
         self.expert = None
 
     def reset(self, scenario: Scenario) -> None:
-        from caps_rl.sim.expert import Expert  # lazy: keeps the registry importable on its own
-
         super().reset(scenario)
         self.expert = Expert(
             **self.expert_kwargs
@@ -248,8 +254,6 @@ class IDMDriver:
         self._ranges = ((-8.0, 4.0), (-STEER_MAX, STEER_MAX))
 
     def reset(self, scenario: Scenario) -> None:
-        from highway_env.vehicle.behavior import IDMVehicle
-
         ego = scenario.ego
         self._ranges = _ranges(scenario)
         self.shadow = IDMVehicle(
@@ -305,8 +309,8 @@ class PlannerDriver(PlanDriver):
     """The learned planner of a checkpoint: scene (``SceneRecorder`` + ``build_scene``, one frame
     per replan as in ``DrivingEnv``) -> ``Planner.plan`` -> the one Tracker.
 
-    The checkpoint is what ``caps_rl.train.stage2.save_checkpoint(path, planner_entries(planner))``
-    writes (the trainer's ``planner.pt``); it is loaded once per worker process, on the CPU unless
+    The checkpoint is what ``save_checkpoint(path, planner_entries(planner))`` writes
+    (caps_rl.checkpoint, caps_rl.models.files: the trainer's ``planner.pt``); it is loaded once per worker process, on the CPU unless
     ``device`` says otherwise. ``perception`` / ``noise``: what the planner sees of the other agents
     (``caps_rl.sim.perception``: the truth, or the noisy detector + tracker).
     """
@@ -321,9 +325,6 @@ class PlannerDriver(PlanDriver):
         perception: str = "privileged",
         noise: Mapping[str, Any] | None = None,
     ) -> None:
-        from caps_rl.sim.perception import make_recorder, noise_params
-        from caps_rl.train.stage2 import load_planner
-
         super().__init__(replan_every)
         self.perception = perception
         self.noise = noise_params(noise)
@@ -341,16 +342,11 @@ class PlannerDriver(PlanDriver):
 
     def scene(self, scenario: Scenario):
         """The planner's input at a replan (records this frame of the scene history)."""
-        from caps_rl.models.planner import PLANNER_IN_KEYS
-        from caps_rl.sim.scene import build_scene
-
         self.recorder.record(scenario)
         return build_scene(self.recorder, scenario).select(*PLANNER_IN_KEYS)
 
     def plan_scenes(self, scenes: list) -> list[np.ndarray]:
         """Plans [15, 4] (float64, ego frame) for scenes of several scenarios, in one batch."""
-        import torch
-
         batch = torch.stack(scenes).to(self.device)
         plans = self.planner.plan(batch)  # in inference mode
         return list(plans.to("cpu", torch.float64).numpy())
@@ -358,8 +354,6 @@ class PlannerDriver(PlanDriver):
     def fork(self) -> PlannerDriver:
         """Another driver of the same planner (shared weights, its own tracker and scene history):
         one per scenario when several are driven side by side (``run_lockstep``)."""
-        from caps_rl.sim.perception import make_recorder
-
         other = copy.copy(self)
         other.recorder = make_recorder(self.perception, self.noise)
         other.tracker, other.plan_world, other._step = None, None, 0
@@ -371,7 +365,6 @@ def _checkpoint_driver(checkpoint: str | None = None, **kw: Any) -> Driver:
     whatever ``register_checkpoint_loader`` installed in this process."""
     if not checkpoint:
         raise ValueError("policy=checkpoint needs checkpoint=PATH (a trained planner checkpoint)")
-    from caps_rl.checkpoint import check_file
 
     check_file(checkpoint, "planner checkpoint")  # missing, a directory, empty: one clear line
     loader = _CHECKPOINT_LOADER.get("loader", PlannerDriver)

@@ -29,14 +29,27 @@ the frames that can be key frames) do.
 
 from __future__ import annotations
 
+import json
 import math
 import os
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
+import torch
+from hydra.core.config_store import ConfigStore
+from omegaconf import OmegaConf
+from tqdm import tqdm
 
-from caps_rl.config import KeyframeRule
+from caps_rl.checkpoint import CheckpointError
+from caps_rl.clustering.caps import VQ_KEYS
+from caps_rl.eval.policies import check_policy, make_driver
+from caps_rl.eval.recording import record_episode
+from caps_rl.models.files import load_stage1
+from caps_rl.sim.control import world_to_ego
+from caps_rl.sim.render import draw_scene
+from caps_rl.sim.scenarios import FAMILIES, SUITES, ScenarioSpec
+from caps_rl.sim.scenarios import suite as suite_specs
 
 MAD_TO_SIGMA = 1.4826  # [-] MAD of a normal distribution -> its standard deviation
 MEANAD_TO_SIGMA = 1.2533  # [-] mean absolute deviation of a normal -> sigma (sqrt(pi / 2))
@@ -45,6 +58,30 @@ ONSET_HORIZON_S = 3.0  # [s] the plan horizon: an event matters once its actor i
 ONSET_MIN_GAP_M = 20.0  # [m] ... or this close in distance (a slow or stopped ego)
 ONSET_FAMILIES = ("stalled_vehicle", "accident", "cut_in")
 STRIP_FRAMES = 6  # key frames shown in the strip at most (the largest jumps)
+
+
+KEYFRAME_SIGNALS = ("quantised", "continuous")
+
+
+@dataclass
+class KeyframeRule:
+    """The key-frame probe's detection rule (``caps_rl.eval.probe``): frame t is a key frame when
+    the modified z-score of ``d_t = |z_t - z_(t-1)|`` exceeds ``z_threshold``, the largest jump
+    within ``min_gap_s`` kept."""
+
+    signal: str = "quantised"  # quantised: z = z_q (the VQ code vector) | continuous: z = z_e
+    z_threshold: float = 3.5  # [-] modified z-score a jump must exceed (Iglewicz-Hoaglin)
+    min_gap_s: float = 1.0  # [s] key frames at least this far apart
+
+    def __post_init__(self) -> None:
+        if self.signal not in KEYFRAME_SIGNALS:
+            raise ValueError(
+                f"keyframes.signal must be one of {list(KEYFRAME_SIGNALS)}, got {self.signal!r}"
+            )
+        for name in ("z_threshold", "min_gap_s"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or value < 0:
+                raise ValueError(f"keyframes.{name} must be a number >= 0, got {value!r}")
 
 
 # ----------------------------------------------------------------------------- the rule
@@ -113,10 +150,6 @@ class ProbeResult:
 
 def embed_scenes(model, scenes, batch_size: int = 256) -> tuple[np.ndarray, ...]:
     """(z_e [T, d], codes [T], z_q [T, d]) of a scene batch under a stage I model (eval mode)."""
-    import torch
-
-    from caps_rl.clustering.caps import VQ_KEYS
-
     was = model.training
     model.eval()
     try:
@@ -163,8 +196,6 @@ def detect(times, codes, z_e, z_q, rule: KeyframeRule) -> ProbeResult:
 
 def other_signal(result: ProbeResult) -> ProbeResult:
     """The same embeddings under the same rule on the other signal (quantised <-> continuous)."""
-    from dataclasses import replace
-
     sig = "continuous" if result.rule.signal == "quantised" else "quantised"
     rule = replace(result.rule, signal=sig)
     return detect(result.times, result.codes, result.z_e, result.z_q, rule)
@@ -289,9 +320,6 @@ def probe_figure(rec, result: ProbeResult, path: str, dpi: int = 90, window_s: f
     """Write the probe PNG of a recording (module docstring); returns ``path``."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
-
-    from caps_rl.logging import draw_scene
-    from caps_rl.sim.control import world_to_ego
 
     frames = rec.replan_frames
     times, codes, kf = result.times, result.codes, result.keyframes
@@ -450,8 +478,6 @@ def model_files(path: str) -> tuple[str | None, str]:
     """(planner file or None, stage I file) of ``path``: a run dir (its newest ``models/round_*``),
     a models folder, a ``stage1.pt`` / ``planner.pt`` (the other one beside it), or a train_offline
     ``checkpoint.pt`` (both in one file). ValueError if no stage I file is there."""
-    from caps_rl.checkpoint import CheckpointError
-
     p = os.path.abspath(path)
     if os.path.isdir(p):
         models = os.path.join(p, "models")
@@ -480,8 +506,6 @@ def model_files(path: str) -> tuple[str | None, str]:
 
 
 def _driver(policy: str, planner: str | None):
-    from caps_rl.eval.policies import make_driver
-
     if policy == "checkpoint":
         if planner is None:
             raise ValueError("policy=checkpoint needs a planner.pt beside the stage I file")
@@ -502,10 +526,6 @@ def probe_scenario(
 ) -> dict:
     """Drive (family, seed) with ``policy``, probe it with the stage I model of ``checkpoint``,
     write the PNG (``output``; None: no figure). Returns the onset row plus ``png``."""
-    from caps_rl.eval.recording import record_episode
-    from caps_rl.sim.scenarios import ScenarioSpec
-    from caps_rl.train.stage2 import load_stage1
-
     planner_path, stage1_path = model_files(checkpoint)
     model = model or load_stage1(stage1_path)
     driver = driver or _driver(policy, planner_path)
@@ -531,11 +551,6 @@ def onset_check(
 ) -> dict:
     """The onset check over the scenarios of ``families`` in ``suite`` (module docstring):
     ``{"rows": [...], "summary": summarise_onsets(rows), ...}``."""
-    from tqdm import tqdm
-
-    from caps_rl.sim.scenarios import suite as suite_specs
-    from caps_rl.train.stage2 import load_stage1
-
     planner_path, stage1_path = model_files(checkpoint)
     model = load_stage1(stage1_path)
     driver = _driver(policy, planner_path)
@@ -616,8 +631,6 @@ class ProbeConfig:
 
 def register() -> None:
     """Put the schema in Hydra's ConfigStore (idempotent)."""
-    from hydra.core.config_store import ConfigStore
-
     ConfigStore.instance().store(name=SCHEMA_NAME, node=ProbeConfig)
 
 
@@ -642,14 +655,6 @@ def format_onsets(summary: dict, window_s: float) -> str:
 
 def main(cfg) -> dict:
     """What ``scripts/probe.py`` runs (a validated ``ProbeConfig`` or DictConfig)."""
-    import json
-
-    from omegaconf import OmegaConf
-
-    from caps_rl.eval.policies import check_policy
-    from caps_rl.sim.scenarios import FAMILIES, SUITES
-    from caps_rl.sim.scenarios import suite as suite_specs
-
     if OmegaConf.is_config(cfg):
         cfg = OmegaConf.to_object(cfg)
     if not cfg.checkpoint:

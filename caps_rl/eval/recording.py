@@ -28,9 +28,15 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
+import torch
+from highway_env.vehicle.kinematics import Vehicle
 
 from caps_rl.eval.metrics import EpisodeLog, episode_metrics
-from caps_rl.sim.control import plan_to_world
+from caps_rl.eval.policies import ExpertDriver
+from caps_rl.eval.rollout import EpisodeRun, make_scenario
+from caps_rl.sim.control import plan_to_world, world_to_ego
+from caps_rl.sim.expert import Expert
+from caps_rl.sim.scene import SceneRecorder, build_scene, fill_hindsight
 
 VIEW_WIDTH_PX, VIEW_HEIGHT_PX = 800, 320  # highway-env view of a video frame
 VIEW_SCALING = 5.0  # [px/m]: 160 m x 64 m of road
@@ -113,8 +119,6 @@ def event_positions(scenario) -> np.ndarray:
 
 def _actor_name(scenario, agent_id: int) -> str:
     """A person's name for the road object with ``agent_id`` (what the ego collided with)."""
-    from highway_env.vehicle.kinematics import Vehicle
-
     obj = next((o for o in scenario.others if scenario.agent_id(o) == agent_id), None)
     if obj is None:
         return "an object"
@@ -204,15 +208,10 @@ class _Capture:
         self._recorder = None
 
     def reset(self, scenario) -> None:
-        from caps_rl.eval.policies import ExpertDriver
-        from caps_rl.sim.scene import SceneRecorder
-
         self.driver.reset(scenario)
         self.frames, self.scene_list, self._step = [], [], 0
         self._own_expert = isinstance(self.driver, ExpertDriver)
         if self.want_expert and not self._own_expert:
-            from caps_rl.sim.expert import Expert
-
             self._expert = Expert()
         self._recorder = SceneRecorder() if self.want_scenes else None
 
@@ -229,8 +228,6 @@ class _Capture:
         return action
 
     def capture(self, scenario, final: bool = False) -> None:
-        from caps_rl.sim.scene import build_scene
-
         ego = scenario.ego
         x, y, h = float(ego.position[0]), float(ego.position[1]), float(ego.heading)
         learner = getattr(self.driver, "plan_world", None)
@@ -261,8 +258,6 @@ class _Capture:
             frame.image, frame.origin, frame.scaling = render_view(scenario)
         self.frames.append(frame)
         if self._recorder is not None and not final:
-            from caps_rl.sim.control import world_to_ego
-
             self._recorder.record(scenario)
             if expert_ego is None and expert_world is not None:
                 expert_ego = world_to_ego(expert_world, x, y, h)
@@ -284,12 +279,8 @@ def record_episode(
     render: highway-env views for a video; scenes: scene TensorDicts (hindsight filled) for
     stage I; expert: the shadow expert's plan (and critical flag) at every frame.
     """
-    import torch
-
-    from caps_rl.eval.closed_loop import EpisodeRun, _make_scenario
-
     cap = _Capture(driver, render=render, scenes=scenes, expert=expert)
-    run = EpisodeRun(spec, scenario_factory or _make_scenario)
+    run = EpisodeRun(spec, scenario_factory or make_scenario)
     cap.reset(run.scenario)
     while not run.done:
         accel, steer = cap.act(run.scenario)
@@ -299,8 +290,6 @@ def record_episode(
     row = episode_metrics(log)
     stacked = None
     if cap.scene_list:
-        from caps_rl.sim.scene import fill_hindsight
-
         stacked = fill_hindsight(torch.stack(cap.scene_list))
     params = getattr(run.scenario, "event_params", None)
     return EpisodeRecording(

@@ -6,14 +6,19 @@ the JSON is written atomically (temp file + ``os.replace``), so a crash leaves n
 
 from __future__ import annotations
 
-import json
 import math
 import os
-import tempfile
-import time
 from collections.abc import Mapping, Sequence
+from dataclasses import asdict, is_dataclass
 
-from caps_rl.eval.metrics import aggregate
+from omegaconf import OmegaConf
+
+from caps_rl.checkpoint import write_json_atomic
+from caps_rl.eval.closed_loop import evaluate_suite, limit_specs
+from caps_rl.eval.config import TRAIN_MIX_EPISODES, TRAIN_MIX_SEED, noise_of, validate
+from caps_rl.models.files import trained_perception
+from caps_rl.sim.perception import perception_kwargs
+from caps_rl.sim.scenarios import suite
 
 # (json key, header, format) of the printed table
 TABLE_COLUMNS = (
@@ -39,12 +44,9 @@ def select_specs(
     seed: int | None = None,
     episodes: int | None = None,
 ) -> list:
-    """The suite's specs, filtered to ``families`` (kept in suite order) and cut to ``limit``."""
-    from caps_rl.sim.scenarios import suite
-
+    """The suite's specs, filtered to ``families`` (kept in suite order) and cut to the ``prefix``
+    of ``limit`` (``closed_loop.limit_specs``)."""
     if suite_name == "train_mix":
-        from caps_rl.eval.config import TRAIN_MIX_EPISODES, TRAIN_MIX_SEED
-
         n = TRAIN_MIX_EPISODES if episodes is None else episodes
         specs = list(
             suite("train_mix", n_episodes=n, seed=TRAIN_MIX_SEED if seed is None else seed)
@@ -54,9 +56,7 @@ def select_specs(
     if families:
         wanted = set(families)
         specs = [s for s in specs if s.family in wanted]
-    if limit is not None:
-        specs = specs[:limit]
-    return specs
+    return limit_specs(specs, limit, "prefix")
 
 
 def _fmt(value, fmt: str) -> str:
@@ -88,49 +88,10 @@ def format_table(result: Mapping, title: str = "") -> str:
     return "\n".join(lines)
 
 
-def _json_safe(obj):
-    """NaN / inf -> None (strict JSON), numpy scalars -> Python."""
-    if isinstance(obj, dict):
-        return {str(k): _json_safe(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_json_safe(v) for v in obj]
-    if hasattr(obj, "item") and not isinstance(obj, (str, bytes)):
-        obj = obj.item()
-    if isinstance(obj, float) and not math.isfinite(obj):
-        return None
-    return obj
-
-
-def write_json_atomic(path: str, payload) -> None:
-    """Write ``payload`` as strict JSON to ``path`` via a temp file in the same folder + os.replace."""
-    folder = os.path.dirname(os.path.abspath(path))
-    os.makedirs(folder, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=".tmp_", suffix=".json", dir=folder)
-    try:
-        with os.fdopen(fd, "w") as fh:
-            json.dump(_json_safe(payload), fh, indent=2, allow_nan=False)
-            fh.write("\n")
-            fh.flush()
-            os.fsync(fh.fileno())
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes it private; results are ordinary files
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-
-
 def evaluate(cfg, print_fn=print) -> dict:
-    """Run the evaluation described by an ``EvalConfig`` (or a DictConfig of it); return the result
-    dict (``overall``, ``families``, ``scenarios``, ``config``, ``wall_time_s``) and write it to
+    """Run the evaluation described by an ``EvaluateConfig`` (or a DictConfig of it); return the result
+    dict (``overall``, ``families``, ``scenarios``, ``config``, ``wall_s``) and write it to
     ``cfg.output`` if set. ValueError on bad values (before any rollout)."""
-    from caps_rl.eval.closed_loop import run_suite
-    from caps_rl.eval.config import noise_of, validate
-    from caps_rl.sim.perception import perception_kwargs
-    from caps_rl.sim.scenarios import FAMILIES
-
     validate(cfg)
     specs = select_specs(cfg.suite, cfg.families, cfg.limit, cfg.seed, cfg.episodes)
     if not specs:
@@ -144,8 +105,6 @@ def evaluate(cfg, print_fn=print) -> dict:
     )
     trained = None
     if cfg.policy == "checkpoint":
-        from caps_rl.train.stage2 import trained_perception
-
         trained = trained_perception(cfg.checkpoint)
         if trained is not None and trained["perception"] != cfg.perception:
             print_fn(
@@ -154,22 +113,18 @@ def evaluate(cfg, print_fn=print) -> dict:
                 f"{trained['perception']} to evaluate it as trained)"
             )
     video_dir = _video_dir(cfg) if cfg.video else None
-    t0 = time.perf_counter()
-    rows = run_suite(
+    result = evaluate_suite(
         specs,
         cfg.policy,
         workers=cfg.workers,
+        batch=cfg.batch,
         progress=cfg.progress,
         driver_kwargs=driver_kwargs,
         video_dir=video_dir,
-        batch=cfg.batch,
     )
-    wall = time.perf_counter() - t0
-    result = aggregate(rows, family_order=FAMILIES)
-    result["scenarios"] = rows
+    rows, wall = result["scenarios"], result["wall_s"]
     result["config"] = _config_dict(cfg)
     result["trained_perception"] = trained
-    result["wall_time_s"] = wall
     title = (
         f"policy={cfg.policy} suite={cfg.suite} scenarios={len(specs)} workers={cfg.workers} "
         f"wall={wall:.1f}s"
@@ -185,15 +140,8 @@ def evaluate(cfg, print_fn=print) -> dict:
 
 
 def _config_dict(cfg) -> dict:
-    try:
-        from omegaconf import OmegaConf
-
-        if OmegaConf.is_config(cfg):
-            return OmegaConf.to_container(cfg, resolve=True)
-    except ImportError:  # pragma: no cover
-        pass
-    from dataclasses import asdict, is_dataclass
-
+    if OmegaConf.is_config(cfg):
+        return OmegaConf.to_container(cfg, resolve=True)
     return asdict(cfg) if is_dataclass(cfg) else dict(cfg)
 
 

@@ -1,6 +1,6 @@
 """What a run's buffer holds: rare-family share, family mix and cluster entropy under one labeller.
 
-Selective capture (issue 12) is judged by the buffer it leaves at equal size: how much of it is
+Selective capture is judged by the buffer it leaves at equal size: how much of it is
 rare-family data and how evenly it covers the contexts. Family shares need no model. Cluster
 entropy does, and each run's own ids come from its own stage I (a uniform run without capture has
 none), so entropies of different runs are comparable only under one common labeller: pass a
@@ -12,13 +12,25 @@ from __future__ import annotations
 
 import math
 import os
+import time
+from dataclasses import replace
 from typing import Any
 
 import torch
 
+from caps_rl.clustering.caps import VQClusterer
 from caps_rl.clustering.diagnostics import cluster_diagnostics
-from caps_rl.data.run_buffer import open_run_buffer
+from caps_rl.clustering.oracle import OracleClusterer
+from caps_rl.clustering.registry import STRATEGIES
+from caps_rl.config import stage1_config
+from caps_rl.data.buffer import make_buffer
 from caps_rl.data.selective import buffer_composition
+from caps_rl.experiments.grid import compose_train_config, load_grid_config, variant_overrides
+from caps_rl.models.planner import Stage1Model
+from caps_rl.run.buffer import open_run_buffer
+from caps_rl.run.state import portable_path
+from caps_rl.sim.scenarios import FAMILIES
+from caps_rl.train.stage1 import run_stage1
 
 
 def run_composition(
@@ -28,9 +40,6 @@ def run_composition(
 
     labeller: None (the run's own cluster ids) or a ``Stage1Model`` that re-labels every sample.
     """
-    from caps_rl.clustering.caps import VQClusterer
-    from caps_rl.sim.scenarios import FAMILIES
-
     buf = open_run_buffer(run_dir, round_idx)
     family = buf.column(("meta", "family")).long()
     if labeller is None:
@@ -45,7 +54,7 @@ def run_composition(
     critical = buf.column(("meta", "critical"), fill=0).bool()
     cfg = buf.config
     return {
-        "run_dir": buf.run_dir,
+        "run_dir": portable_path(buf.run_dir),
         "round": buf.round,
         "sampler": cfg.sampler.name,
         "selective": bool(cfg.collect.selective.enabled),
@@ -95,15 +104,6 @@ def fit_alignment(run_dir: str, spec: str, seed: int = 0, round_idx: int | None 
     """Fit a fresh stage I (the run's model sizes; ``spec``'s steps, batch, quantiser and code
     count) on uniform draws from the run's buffer, label it, and report `cluster_diagnostics`: would
     a stage I of these settings separate the rare situations of this buffer?"""
-    import time
-    from dataclasses import replace
-
-    from caps_rl.clustering.caps import VQClusterer
-    from caps_rl.config import stage1_config
-    from caps_rl.data.buffer import make_buffer
-    from caps_rl.models.planner import Stage1Model
-    from caps_rl.train.stage1 import run_stage1
-
     fit = parse_fit(spec)
     buf = open_run_buffer(run_dir, round_idx)
     samples = buf.samples()
@@ -132,7 +132,7 @@ def fit_alignment(run_dir: str, spec: str, seed: int = 0, round_idx: int | None 
     family = buf.column(("meta", "family")).long()
     critical = buf.column(("meta", "critical"), fill=0).bool()
     return {
-        "run_dir": buf.run_dir,
+        "run_dir": portable_path(buf.run_dir),
         "fit": fit,
         "seed": seed,
         "samples": buf.n,
@@ -147,8 +147,6 @@ def fit_alignment(run_dir: str, spec: str, seed: int = 0, round_idx: int | None 
 def design_config(variant: str, preset: str = "bench"):
     """The `TrainConfig` a grid cell of ``variant`` (a name of configs/grid.yaml's ``variants`` or
     a sampler) trains with at ``preset``: the stage I design it would fit."""
-    from caps_rl.experiments.grid import compose_train_config, load_grid_config, variant_overrides
-
     grid = load_grid_config([f"preset={preset}"])
     return compose_train_config([f"preset={preset}", *variant_overrides(grid, variant)])
 
@@ -166,16 +164,6 @@ def fit_design(
     ``batch_size`` (default: the preset's whole run, rounds x stage1.steps at stage1.batch_size),
     then every sample labelled; `caps_oracle*` variants label with the privileged ids, k-means
     variants are not stage I designs. Returns `cluster_diagnostics` and the fit's figures."""
-    import time
-
-    from caps_rl.clustering.caps import VQClusterer
-    from caps_rl.clustering.oracle import OracleClusterer
-    from caps_rl.clustering.registry import STRATEGIES
-    from caps_rl.config import stage1_config
-    from caps_rl.data.buffer import make_buffer
-    from caps_rl.models.planner import Stage1Model
-    from caps_rl.train.stage1 import run_stage1
-
     cfg = design_config(variant, preset)
     name, k = cfg.sampler.name, cfg.sampler.num_clusters
     labels, stage1_variant = STRATEGIES[name][0], STRATEGIES[name][1]

@@ -18,6 +18,9 @@ planner evaluated on the same suites (no training; one "seed").
 
 from __future__ import annotations
 
+import json
+import os
+import platform
 import shutil
 import subprocess
 import time
@@ -25,8 +28,20 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from caps_rl.config import SAMPLERS, ConfigError, as_dict
+from hydra import compose, initialize_config_dir
+from hydra.core.global_hydra import GlobalHydra
+from hydra.errors import HydraException
+from omegaconf import OmegaConf
+from omegaconf.errors import OmegaConfBaseException
+
+from caps_rl.checkpoint import write_json_atomic
+from caps_rl.config import SAMPLERS, ConfigError, as_dict, to_config, validate
+from caps_rl.config import register as register_train
+from caps_rl.eval.closed_loop import eval_specs, evaluate_suite
+from caps_rl.experiments.offline_cell import train_offline_cell
+from caps_rl.run.state import portable_path
 from caps_rl.sim.perception import PERCEPTIONS, perception_kwargs
+from caps_rl.train.trainer import ContinualTrainer
 
 CONFIG_DIR = Path(__file__).resolve().parents[2] / "configs"
 REPO_ROOT = CONFIG_DIR.parent
@@ -65,9 +80,6 @@ def load_grid_config(argv: list[str]) -> GridConfig:
     Not Hydra's command line: there, ``preset=...`` would select a config group of this file
     (configs/preset/ exists for continual_train), while here it is a plain key.
     """
-    from omegaconf import OmegaConf
-    from omegaconf.errors import OmegaConfBaseException
-
     argv = list(argv)
     if argv and argv[0] in ("run", "report"):
         argv[0] = f"action={argv[0]}"
@@ -88,8 +100,6 @@ def load_grid_config(argv: list[str]) -> GridConfig:
 
 def to_grid_config(cfg: Any) -> GridConfig:
     """A validated GridConfig from a DictConfig / dict; ConfigError naming the key."""
-    from omegaconf import OmegaConf
-
     if not isinstance(cfg, GridConfig):
         cfg = OmegaConf.to_object(OmegaConf.merge(OmegaConf.structured(GridConfig), cfg))
     if cfg.action not in ("run", "report"):
@@ -141,14 +151,6 @@ def variant_overrides(grid: GridConfig, name: str) -> list[str]:
 
 def compose_train_config(overrides: list[str]):
     """The validated `TrainConfig` of configs/continual_train.yaml with `overrides` (Hydra syntax)."""
-    from hydra import compose, initialize_config_dir
-    from hydra.core.global_hydra import GlobalHydra
-    from hydra.errors import HydraException
-    from omegaconf.errors import OmegaConfBaseException
-
-    from caps_rl.config import register as register_train
-    from caps_rl.config import to_config, validate
-
     register_train()
     try:
         if GlobalHydra.instance().is_initialized():  # inside a @hydra.main app: same search path
@@ -194,9 +196,6 @@ def cell_overrides(grid: GridConfig, variant: str, seed: int) -> list[str]:
 
 def machine() -> dict:
     """The CPU a cell ran on: results are bit for bit on one machine, not across CPUs."""
-    import os
-    import platform
-
     cpu = platform.processor() or platform.machine()
     try:
         with open("/proc/cpuinfo") as f:
@@ -232,27 +231,15 @@ def final_eval(
 ) -> dict:
     """`policy` over a final suite (cached in `cache`): overall, families and every scenario row.
     `driver_kwargs` go to the driver besides the checkpoint (a learned planner's perception)."""
-    from caps_rl.eval.closed_loop import run_suite
-    from caps_rl.eval.metrics import aggregate
-    from caps_rl.eval.report import write_json_atomic
-    from caps_rl.sim.scenarios import FAMILIES
-    from caps_rl.train.trainer import eval_specs
-
     if cache is not None and cache.is_file():
-        import json
-
         return json.loads(cache.read_text())
     specs = eval_specs(suite, limit)
     kwargs = {"checkpoint": str(checkpoint)} if checkpoint is not None else {}
     kwargs.update(driver_kwargs or {})
-    t0 = time.perf_counter()
-    rows = run_suite(
-        specs, policy, workers=workers, progress=False, driver_kwargs=kwargs, batch=batch
+    result = evaluate_suite(
+        specs, policy, workers=workers, batch=batch, progress=False, driver_kwargs=kwargs
     )
-    result = aggregate(rows, family_order=FAMILIES)
-    result["scenarios"] = rows
     result["suite"], result["limit"] = suite, limit
-    result["wall_s"] = time.perf_counter() - t0
     if cache is not None:
         write_json_atomic(str(cache), result)
     return result
@@ -301,10 +288,6 @@ def curve_evals(grid: GridConfig, cfg, snapshots: dict[int, Path], print_fn=prin
 
 def run_cell(grid: GridConfig, variant: str, seed: int, print_fn=print) -> dict:
     """Train (or resume) and evaluate one cell; write its JSON and planner; return the record."""
-    import json
-
-    from caps_rl.eval.report import write_json_atomic
-
     path = cell_path(grid, variant, seed)
     if path.is_file():
         record = json.loads(path.read_text())
@@ -333,13 +316,9 @@ def run_cell(grid: GridConfig, variant: str, seed: int, print_fn=print) -> dict:
         }
         train_s, history, config, planner_file = 0.0, [], None, None
     else:
-        from caps_rl.train.trainer import ContinualTrainer
-
         cfg = compose_train_config(cell_overrides(grid, variant, seed))
         t_train = time.perf_counter()
         if cfg.offline.dataset is not None:  # an offline preset: stage I and II on a dataset
-            from caps_rl.experiments.offline_cell import train_offline_cell
-
             print_fn(f"[grid] offline cell {variant} seed {seed} in {cfg.run_dir}")
             if cfg.offline.snapshots and "val" not in grid.final_suites:
                 raise ConfigError(
@@ -370,6 +349,7 @@ def run_cell(grid: GridConfig, variant: str, seed: int, print_fn=print) -> dict:
             for s in grid.final_suites
         }
         history, config = summary["history"], as_dict(cfg)
+        config["run_dir"] = portable_path(cfg.run_dir)  # no absolute path in a committed cell
         planner_file = path.with_suffix(".planner.pt")
         path.parent.mkdir(parents=True, exist_ok=True)
         shutil.copyfile(planner, planner_file)
@@ -404,8 +384,6 @@ def add_suites(
     """A finished cell evaluated on more final suites: its committed planner (or the expert) on
     each of ``suites``, under the perception it was trained with; nothing retrains. The cell JSON
     is rewritten with the new evals beside the old ones."""
-    from caps_rl.eval.report import write_json_atomic
-
     variant = record["cell"]["variant"]
     for suite in suites:
         print_fn(f"[grid] {path}: adding final suite {suite} (no training)")

@@ -32,12 +32,24 @@ from pathlib import Path
 from typing import Any
 
 import torch
+from torchrl.data import RandomSampler, TensorDictReplayBuffer
 
+from caps_rl.checkpoint import save_checkpoint, write_json_atomic
+from caps_rl.clustering.diagnostics import cluster_diagnostics, headline
 from caps_rl.config import ConfigError, TrainConfig, as_dict, stage1_config
+from caps_rl.data.buffer import scratch_for, stored_column, write_clusters
+from caps_rl.data.dataset import dataset_info, is_dataset_dir, load_dataset
+from caps_rl.models.files import load_stage1, planner_entries
+from caps_rl.models.planner import Planner, PlannerConfig, Stage1Model
+from caps_rl.run import seeding
+from caps_rl.sim.perception import perception_kwargs
+from caps_rl.train.clusters import make_strategy
+from caps_rl.train.common import make_ema, make_optimizer
+from caps_rl.train.stage1 import run_stage1
+from caps_rl.train.stage2 import run_stage2
 
 DATA_ENV = "CAPS_RL_DATA"  # where named datasets live (default: <repo>/data)
 REPO_ROOT = Path(__file__).resolve().parents[2]
-SEED_STRIDE = 1009  # phase seeds: (seed * stride) * 4 + salt, the trainer's round-0 rule
 CELL_CONFIG = "offline_cell.json"
 
 
@@ -47,8 +59,6 @@ def datasets_dir() -> Path:
 
 def dataset_path(name: str) -> Path:
     """A dataset's directory: ``name`` itself if it is a path to one, else ``$CAPS_RL_DATA/name``."""
-    from caps_rl.data.dataset import is_dataset_dir
-
     given = Path(name).expanduser()
     if given.is_absolute() or is_dataset_dir(given):
         return given
@@ -58,8 +68,6 @@ def dataset_path(name: str) -> Path:
 def check_dataset(cfg: TrainConfig) -> Path:
     """The cell's dataset directory, checked to hold ``offline.episodes`` episodes; a ConfigError
     naming ``offline.dataset`` (with the command that builds it) or ``offline.episodes``."""
-    from caps_rl.data.dataset import dataset_info, is_dataset_dir
-
     path = dataset_path(cfg.offline.dataset)
     if not is_dataset_dir(path):
         raise ConfigError(
@@ -74,26 +82,19 @@ def check_dataset(cfg: TrainConfig) -> Path:
     return path
 
 
-def _seed(cfg: TrainConfig, salt: int) -> int:
-    return (cfg.seed * SEED_STRIDE) * 4 + salt
-
-
 def _phase_cfg(cfg: TrainConfig, params, salt: int) -> dict:
     return {
         **asdict(params),
         "device": cfg.device,
         "progress": cfg.progress,
-        "seed": _seed(cfg, salt),
+        "seed": seeding.stage_seed(cfg.seed, 0, salt),  # the trainer's round-0 seeds
     }
 
 
 def _write_atomic(path: Path, obj: Any) -> None:
-    from caps_rl.train.stage2 import save_checkpoint
-
+    """A phase's output, JSON or torch, through caps_rl.checkpoint's atomic writers."""
     if path.suffix == ".json":
-        tmp = path.with_name(f".{path.name}.tmp")
-        tmp.write_text(json.dumps(obj, indent=1, sort_keys=True, default=str))
-        os.replace(tmp, path)
+        write_json_atomic(str(path), obj)
     else:
         save_checkpoint(path, obj)
 
@@ -101,15 +102,6 @@ def _write_atomic(path: Path, obj: Any) -> None:
 def train_offline_cell(cfg: TrainConfig, print_fn=print) -> dict:
     """Train one offline cell into ``cfg.run_dir``; returns ``{"history": [record], "planner":
     path, "dataset": {...}}`` (one record: the phases' figures, as a trainer round's)."""
-    from caps_rl.clustering.diagnostics import cluster_diagnostics, headline
-    from caps_rl.data.buffer import scratch_for, stored_column, write_clusters
-    from caps_rl.data.dataset import load_dataset
-    from caps_rl.models.planner import Planner, PlannerConfig, Stage1Model
-    from caps_rl.train.common import make_ema, make_optimizer
-    from caps_rl.train.stage1 import run_stage1
-    from caps_rl.train.stage2 import load_stage1, planner_entries, run_stage2
-    from caps_rl.train.trainer import _make_strategy
-
     path = check_dataset(cfg)
     run_dir = Path(cfg.run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
@@ -131,12 +123,8 @@ def train_offline_cell(cfg: TrainConfig, print_fn=print) -> dict:
     t0 = time.perf_counter()
     scratch = scratch_for(run_dir / "buffer")
     try:
-        from caps_rl.data.dataset import dataset_info
-
         info = dataset_info(path, cfg.offline.episodes)
-        strategy = _make_strategy(
-            replace(cfg, buffer=replace(cfg.buffer, capacity=info["samples"]))
-        )
+        strategy = make_strategy(replace(cfg, buffer=replace(cfg.buffer, capacity=info["samples"])))
         rb, _ = load_dataset(
             path,
             episodes=cfg.offline.episodes,
@@ -162,7 +150,11 @@ def train_offline_cell(cfg: TrainConfig, print_fn=print) -> dict:
                 )
                 opt = make_optimizer(model, cfg.stage1)
                 stats = run_stage1(
-                    model, rb, _phase_cfg(cfg, cfg.stage1, 1), optimizer=opt, strategy=strategy
+                    model,
+                    rb,
+                    _phase_cfg(cfg, cfg.stage1, seeding.STAGE1_SALT),
+                    optimizer=opt,
+                    strategy=strategy,
                 )
                 rec["stage1_loss"] = stats.get("loss_last")
                 _write_atomic(
@@ -201,7 +193,6 @@ def train_offline_cell(cfg: TrainConfig, print_fn=print) -> dict:
             steps = cfg.stage2.steps
             first = int(round(cfg.offline.uniform_first * steps))
             deployed = planner if ema is None else ema.module
-            from caps_rl.sim.perception import perception_kwargs
 
             trained = {"perception": "privileged", **perception_kwargs(cfg.perception, cfg.noise)}
             snapshots: dict[str, str] = {}
@@ -222,17 +213,16 @@ def train_offline_cell(cfg: TrainConfig, print_fn=print) -> dict:
 
             stats: dict[str, Any] = {}
             if first:  # deferred re-weighting: uniform draws from the same storage first
-                from torchrl.data import RandomSampler, TensorDictReplayBuffer
-
                 uniform = TensorDictReplayBuffer(
                     storage=rb.storage, sampler=RandomSampler(), batch_size=cfg.stage2.batch_size
                 )
-                run = {**_phase_cfg(cfg, cfg.stage2, 2), "steps": first}
+                run = {**_phase_cfg(cfg, cfg.stage2, seeding.STAGE2_SALT), "steps": first}
                 stats["uniform"] = run_stage2(
                     planner, opt, uniform, run, ema=ema, on_step=snapshot(0)
                 )
             if steps - first:
-                run = {**_phase_cfg(cfg, cfg.stage2, 3 if first else 2), "steps": steps - first}
+                salt = seeding.STAGE2_AFTER_UNIFORM_SALT if first else seeding.STAGE2_SALT
+                run = {**_phase_cfg(cfg, cfg.stage2, salt), "steps": steps - first}
                 stats["sampler"] = run_stage2(
                     planner, opt, rb, run, strategy=strategy, ema=ema, on_step=snapshot(first)
                 )

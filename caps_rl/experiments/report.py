@@ -7,19 +7,21 @@ for byte (fixed bootstrap seed, fixed number formats, sorted keys, PNGs without 
 from __future__ import annotations
 
 import json
+import re
 from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
 
 import numpy as np
 
 from caps_rl.experiments.stats import BOOT_SEED, CI_LEVEL, N_BOOT, hierarchical_bootstrap
+from caps_rl.sim.scenarios import FAMILIES, RARE_FAMILIES
 
 SUMMARY_FILE = "summary.json"
 TABLE1 = ("expert", "uniform", "endpoint", "anchor", "per", "caps")
 TABLE2 = ("caps", "caps_no_agents", "caps_no_agents_map")
-PERCEPTION_ROWS = ("uniform", "caps")  # issue 13: trained and evaluated under `perception=noisy`
-QUANTIZER_ROWS = {"caps": "vq", "caps_fsq": "fsq"}  # issue 12: the same CAPS, VQ or FSQ stage I
-# issue 12: (sampler, capture) at one buffer size; each selective row is paired with its plain row
+PERCEPTION_ROWS = ("uniform", "caps")  # trained and evaluated under `perception=noisy`
+QUANTIZER_ROWS = {"caps": "vq", "caps_fsq": "fsq"}  # the same CAPS, VQ or FSQ stage I
+# selective capture: (sampler, capture) at one buffer size; each selective row is paired with its plain row
 CAPTURE_ROWS = {
     "uniform_cap3k": ("uniform", "plain", None),
     "caps_cap3k": ("caps", "plain", None),
@@ -159,8 +161,6 @@ def summarize(cells: Iterable[Mapping], suite: str = "bench220") -> dict:
     """``{"samplers": {variant: {"seeds", "sr", "ds", "rc", "rare_sr", "families", ...}}}``: each
     figure ``[mean, lo, hi]`` in percent (times in s), lo/hi the 95 % CI over seeds and scenarios;
     ``sr_vs_uniform`` / ``ds_vs_uniform``: the paired difference to uniform (same perception)."""
-    from caps_rl.sim.scenarios import FAMILIES, RARE_FAMILIES
-
     out: dict[str, dict] = {}
     cells = list(cells)
     groups = _by_variant(cells, suite)
@@ -230,8 +230,6 @@ def _metric_rows(s: Mapping, variants, keys, paper: Mapping, paper_fmt) -> list[
 
 
 def table1(summary: Mapping) -> str:
-    from caps_rl.sim.scenarios import FAMILIES
-
     s = summary["samplers"]
     head = [
         "sampler",
@@ -566,8 +564,6 @@ def plot_family_sr(summary: Mapping, path: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from caps_rl.sim.scenarios import FAMILIES
-
     s = summary["samplers"]
     names = [v for v in (*TABLE1, *TABLE2) if v in s]
     names = list(dict.fromkeys(names))
@@ -601,8 +597,6 @@ SIZING_DIR = "sizing"  # results/sizing/val_curve_*.json: the learning curves th
 def load_sizing_curves(results_dir: str | Path) -> dict[str, dict[int, list[float]]]:
     """``{variant: {stage II draws: [val SR per seed]}}`` from results/sizing/val_curve_*.json
     (runs named ``<variant>_s<seed>``, rounds evaluated on all of val after training)."""
-    import re
-
     curves: dict[str, dict[int, list[float]]] = {}
     folder = Path(results_dir) / SIZING_DIR
     for path in sorted(folder.glob("val_curve_*.json")) if folder.is_dir() else []:
@@ -663,6 +657,9 @@ def plot_learning_curve(
         ax.fill_between(xs, lo, hi, color=line.get_color(), alpha=0.15)
     if curve:
         ax.set_xscale("log")
+        ticks = sorted({p["draws"] for pts in curve["samplers"].values() for p in pts})
+        ax.set_xticks(ticks, [f"{t / 1000:g}k" for t in ticks])
+        ax.minorticks_off()
     ax.set_xlabel("stage II draws (samples)")
     ax.set_ylabel("SR % on val")
     if ax.get_legend_handles_labels()[0]:
@@ -691,8 +688,6 @@ def summarize_curve(cells: Iterable[Mapping]) -> dict | None:
     that no later point beats: every later point's paired SR difference to it (same seeds, same
     scenarios) has a CI reaching 0 or below. The budget is the largest plateau of the variants, so
     every variant of the size gets the same draws."""
-    from caps_rl.sim.scenarios import RARE_FAMILIES
-
     groups: dict[str, list[Mapping]] = {}
     for c in cells:
         if _curve_points(c):
@@ -762,8 +757,9 @@ def write_report(results_dir: str | Path, preset: str, docs: str | Path) -> dict
     fam_png = docs.with_name(f"{preset}_family_sr.png")
     curve_png = docs.with_name(f"{preset}_val_curve.png")
     plot_family_sr(bench, fam_png)
-    sizing = load_sizing_curves(results_dir)
     curve = summarize_curve(cells)
+    # the continual sizing runs belong to the continual presets; an offline curve has its own
+    sizing = {} if curve else load_sizing_curves(results_dir)
     plot_learning_curve(cells, curve_png, sizing, curve)
     designs = load_designs(results_dir)
     commits = sorted({c.get("commit") or "unknown" for c in cells})
@@ -869,12 +865,18 @@ def write_report(results_dir: str | Path, preset: str, docs: str | Path) -> dict
         "",
         "## Learning curve on val",
         "",
-        "Val SR (all 110 scenarios) against stage II draws: the runs that sized this preset "
-        f"(`{Path(results_dir) / SIZING_DIR}/`, their command inside) and any periodic "
-        "evaluations of the cells.",
-        "",
-        _curve_table(sizing),
-        "",
+        *(
+            [
+                "Val SR (all 110 scenarios) against stage II draws: the runs that sized this "
+                f"preset (`{Path(results_dir) / SIZING_DIR}/`, their command inside) and any "
+                "periodic evaluations of the cells.",
+                "",
+                _curve_table(sizing),
+                "",
+            ]
+            if not curve
+            else []
+        ),
         *(
             [
                 "Offline cells: each planner saved after the listed stage II draws "

@@ -30,23 +30,25 @@ from caps_rl.models.encoder import (
     AG_WIDTH,
     AG_X,
     AG_Y,
-    FUTURE_STEPS,
     MAP_DX,
     MAP_DY,
     MAP_ON_ROUTE,
     MAP_SPEED_LIMIT,
     MAP_X,
     MAP_Y,
-    PLAN_FEATURES,
     PLAN_HEADING,
     PLAN_SPEED,
-    SAMPLE_DT,
     _check_positive,
     wrap_angle,
 )
+from caps_rl.sim.contract import (
+    EGO_LENGTH_M,
+    EGO_WIDTH_M,
+    FUTURE_STEPS,
+    PLAN_FEATURES,
+    REPLAN_DT,
+)
 
-EGO_LENGTH_M = 5.0  # [m] highway-env Vehicle.LENGTH
-EGO_WIDTH_M = 2.0  # [m] highway-env Vehicle.WIDTH
 LANE_HALF_WIDTH_M = 2.0  # [m] highway-env StraightLane.DEFAULT_WIDTH / 2
 CANDIDATE_FEATURES = 8  # x, y, dir x, dir y, on_route, speed limit, is_route, is_stop
 NEG_INF = -1e9  # logit of a masked candidate (finite: no NaN when a whole row is masked)
@@ -233,7 +235,7 @@ def offroad_mask(points: Tensor, map_xy: Tensor, map_mask: Tensor, half_width: f
     return (dist > half_width) & has_map
 
 
-def constant_velocity_forecast(agents_now: Tensor, steps: int, dt: float = SAMPLE_DT) -> Tensor:
+def constant_velocity_forecast(agents_now: Tensor, steps: int, dt: float = REPLAN_DT) -> Tensor:
     """``agents_now [B, N, F_a]`` (current states) -> poses ``[B, N, steps, 3]`` (x, y, heading)."""
     t = torch.arange(1, steps + 1, dtype=agents_now.dtype, device=agents_now.device) * dt
     cos, sin = agents_now[..., AG_COS], agents_now[..., AG_SIN]

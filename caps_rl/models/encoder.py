@@ -6,8 +6,7 @@ from the max-pools, and padded tokens are excluded from attention through key pa
 There is no positional encoding over tokens, so the ego token is invariant to the order of the
 agents and of the map polylines (only a per-type embedding tells ego/agent/map/route apart).
 
-Scene contract dims come from ``caps_rl.sim.scene`` when that module is importable; the local
-fallback constants below are copied from /work/notes/CONTRACT.md and must stay equal to it.
+The scene dims are the sample contract's (``caps_rl.sim.contract``).
 """
 
 from __future__ import annotations
@@ -19,25 +18,16 @@ import torch.nn.functional as F
 from tensordict import TensorDictBase
 from torch import Tensor, nn
 
-try:  # the scene module owns the contract; fall back to the contract's numbers while it is absent
-    from caps_rl.sim.scene import (
-        AGENT_FEATURES,
-        EGO_FEATURES,
-        FUTURE_STEPS,
-        MAP_FEATURES,
-        PAST_STEPS,
-        PLAN_FEATURES,
-    )
-except ImportError:  # pragma: no cover - depends on the SCENE engineer's progress
-    PAST_STEPS = 11
-    FUTURE_STEPS = 15
-    EGO_FEATURES = 7
-    AGENT_FEATURES = 9
-    MAP_FEATURES = 7
-    PLAN_FEATURES = 4
+from caps_rl.sim.contract import (
+    AGENT_FEATURES,
+    EGO_FEATURES,
+    FUTURE_STEPS,
+    MAP_FEATURES,
+    PLAN_FEATURES,
+    REPLAN_DT,
+)
 
-SAMPLE_DT = 0.2  # [s] spacing of past frames and plan waypoints (REPLAN_DT in the contract)
-HORIZON_S = FUTURE_STEPS * SAMPLE_DT  # [s] plan horizon, used to normalise time features
+HORIZON_S = FUTURE_STEPS * REPLAN_DT  # [s] plan horizon, used to normalise time features
 N_BOUNDARY_TYPES = 3  # map boundary type: 0 none, 1 striped, 2 continuous
 PAD_BIAS = -1e9  # attention logit added for a padded key (float32 exp of it is exactly 0)
 
@@ -235,7 +225,7 @@ def _next_deltas(xy: Tensor, mask: Tensor) -> Tensor:
 def _time_features(n: int, future: bool, like: Tensor) -> Tensor:
     """Time of each step relative to now, over the plan horizon, and an is_future flag: ``[n, 2]``."""
     steps = torch.arange(n, dtype=like.dtype, device=like.device)
-    t = (steps + 1) * SAMPLE_DT if future else (steps - (n - 1)) * SAMPLE_DT
+    t = (steps + 1) * REPLAN_DT if future else (steps - (n - 1)) * REPLAN_DT
     flag = torch.full_like(t, 1.0 if future else 0.0)
     return torch.stack([t / HORIZON_S, flag], dim=-1)
 
@@ -294,8 +284,8 @@ class VectorNetEncoder(nn.Module):
             now_heading = torch.atan2(past[..., -1:, EGO_SIN], past[..., -1:, EGO_COS])
             prev_heading = torch.cat([now_heading, heading[..., :-1]], dim=-1)
             prev_speed = torch.cat([past[..., -1:, EGO_SPEED], fut[..., :-1, PLAN_SPEED]], dim=-1)
-            fut_accel = (fut[..., PLAN_SPEED] - prev_speed) / SAMPLE_DT
-            fut_yaw = wrap_angle(heading - prev_heading) / SAMPLE_DT
+            fut_accel = (fut[..., PLAN_SPEED] - prev_speed) / REPLAN_DT
+            fut_yaw = wrap_angle(heading - prev_heading) / REPLAN_DT
             xy = torch.cat([xy, fut[..., :2]], dim=-2)
             cos_sin = torch.cat([cos_sin, torch.stack([heading.cos(), heading.sin()], -1)], dim=-2)
             speed = torch.cat([speed, fut[..., PLAN_SPEED]], dim=-1)
@@ -569,14 +559,7 @@ def _encoder_layer(
 
 
 __all__ = [
-    "AGENT_FEATURES",
-    "EGO_FEATURES",
-    "FUTURE_STEPS",
     "HORIZON_S",
-    "MAP_FEATURES",
-    "PAST_STEPS",
-    "PLAN_FEATURES",
-    "SAMPLE_DT",
     "EncoderConfig",
     "PolylineSubgraph",
     "VectorNetEncoder",

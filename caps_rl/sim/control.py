@@ -15,7 +15,8 @@ from __future__ import annotations
 
 import numpy as np
 
-DT = 0.1  # [s] control / simulation step
+from caps_rl.sim.contract import DT
+
 PLAN_DT = 0.2  # [s] spacing of plan waypoints
 ACCEL_RANGE = (-8.0, 4.0)  # [m/s2] matches Scenario.ACCEL_RANGE
 STEER_MAX = (

@@ -27,7 +27,17 @@ from torch import nn
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
+from caps_rl.sim.contract import (
+    CONTROL_STEPS_PER_REPLAN,
+    DT,
+    FUTURE_STEPS,
+    META_SHAPES,
+    PLAN_FEATURES,
+    REPLAN_DT,
+    SCENE_SHAPES,
+)
 from caps_rl.sim.control import Tracker, plan_to_world
+from caps_rl.sim.expert import Expert
 from caps_rl.sim.perception import (
     HINDSIGHT_KEY,
     HINDSIGHT_SHAPES,
@@ -36,16 +46,8 @@ from caps_rl.sim.perception import (
     hindsight_view,
     make_recorder,
 )
-from caps_rl.sim.scene import (
-    CONTROL_STEPS_PER_REPLAN,
-    DT,
-    FUTURE_STEPS,
-    META_SHAPES,
-    PLAN_FEATURES,
-    REPLAN_DT,
-    SCENE_SHAPES,
-    build_scene,
-)
+from caps_rl.sim.scenarios import Scenario
+from caps_rl.sim.scene import build_scene
 
 # plan (action) bounds in the ego frame; wide: they describe, they do not clip
 PLAN_X_RANGE = (-30.0, 150.0)  # [m]
@@ -98,14 +100,10 @@ def plan_spec(device=None) -> Bounded:
 
 
 def _default_scenario_factory(spec):
-    from caps_rl.sim.scenarios import Scenario
-
     return Scenario(spec)
 
 
 def _default_expert():
-    from caps_rl.sim.expert import Expert
-
     return Expert()
 
 

@@ -13,7 +13,8 @@ Life cycle, called by the Scenario (duck-typed: it needs `.road`, `.ego`, `.time
 - `after_step(scn)` every step after the dynamics: evaluates triggers, sets target lanes.
 
 Every drawn parameter is a constructor argument, so a test can build an event with known values;
-the families in `scenarios.py` draw them from the scenario's own generator. `params()` returns them.
+the family builders (`families/`) draw them from the scenario's own generator. `params()` returns
+them.
 """
 
 from __future__ import annotations
@@ -27,9 +28,10 @@ from highway_env.vehicle.behavior import IDMVehicle
 from highway_env.vehicle.kinematics import Vehicle
 from highway_env.vehicle.objects import Obstacle
 
+from caps_rl.sim.contract import DT
+
 CAR_LENGTH = 5.0  # [m] highway-env Vehicle.LENGTH
 CAR_WIDTH = 2.0  # [m] highway-env Vehicle.WIDTH
-DT = 0.1  # [s] control / simulation step
 LANE_CHANGE_KP = 1.0 / 0.6  # [1/s] speed-tracking gain used while an event scripts a vehicle
 
 

@@ -20,34 +20,35 @@ Every replan (``Expert.plan``):
    weighted sum of progress, time-to-collision, comfort and route lane, minus lane-change costs,
    plus hysteresis on the previous lane and speed;
 5. the best proposal's first 3 s at 0.2 s is the plan, in the ego frame (+y = driver's right).
+
+``Expert.plan`` runs these steps in order, one method or function each. Lane geometry and the
+route's lane sequences are in ``lane_geometry``, the forecasts and their projection in
+``expert_forecast``, the time base and the IDM simulation in ``expert_rollout``.
 """
 
 from __future__ import annotations
 
-import weakref
 from dataclasses import dataclass
 
 import numpy as np
 
 from caps_rl.sim.control import world_to_ego, wrap_angle
+from caps_rl.sim.expert_forecast import agents_in_ego_lane, forecast, frenet, through_nodes
+from caps_rl.sim.expert_rollout import A_MAX, HORIZON_S, N_SIM, SIM_DT, idm_rollout
+from caps_rl.sim.lane_geometry import (
+    BRANCH_DS,
+    BRANCH_LENGTH,
+    along_xy,
+    cache_for,
+    route_position,
+    route_sequence,
+)
 
-# -- time base --------------------------------------------------------------------------------
-SIM_DT = 0.1  # [s] proposal simulation step
-HORIZON_S = 4.0  # [s] proposal simulation horizon
-N_SIM = int(round(HORIZON_S / SIM_DT))  # 40 steps
+# -- plan (the simulation's time base is in expert_rollout) -----------------------------------
 PLAN_DT = 0.2  # [s] plan waypoint spacing
 PLAN_STEPS = 15  # waypoints (t = 0.2 .. 3.0 s)
 PLAN_STRIDE = int(round(PLAN_DT / SIM_DT))
-PROJ_EVERY = (
-    4  # forecasts are projected on the centrelines every 4 steps (0.4 s), then interpolated
-)
-_PROJ_T = np.arange(0, N_SIM + 1, PROJ_EVERY)  # the projected steps
-_PROJ_LO = np.minimum(
-    np.arange(N_SIM + 1) // PROJ_EVERY, len(_PROJ_T) - 1
-)  # every step: the one before
-_PROJ_HI = np.minimum(_PROJ_LO + 1, len(_PROJ_T) - 1)  # ... and after, with weights
-_PROJ_W_HI = (np.arange(N_SIM + 1) % PROJ_EVERY) / PROJ_EVERY
-_PROJ_W_LO = 1 - _PROJ_W_HI
+_N_PLAN = PLAN_STEPS * PLAN_STRIDE  # simulation steps the plan covers (3 s)
 
 # -- proposals --------------------------------------------------------------------------------
 SPEED_FRACTIONS = (0.2, 0.4, 0.6, 0.8, 1.0)  # of the lane speed limit
@@ -56,44 +57,18 @@ EVASIVE_CHANGE_TIME = 1.8  # [s] blend duration of an evasive lane change (block
 DOUBLE_CHANGE_STRETCH = 1.5  # [-] blend length factor when changing two lanes at once
 KEEP_BLEND_TIME = 1.5  # [s] blend back to the current centreline
 BLEND_MIN = 8.0  # [m] shortest blend length
-BRANCH_DS = 1.0  # [m] sampling of branch centrelines
-BRANCH_LENGTH = 200.0  # [m] centreline length ahead of the ego
 _STATIONS = BRANCH_DS * np.arange(
     int(round(BRANCH_LENGTH / BRANCH_DS)) + 1
 )  # [m] centreline samples [K]
-SEQ_BACK = 60.0  # [m] cached lane sequences start this far before their first lane (straight)
-PROJ_STRIDE = 4  # project on every 4th centreline sample (4 m), then refine on its tangent
 CORRIDOR_MARGIN = 0.3  # [m] lateral margin of the IDM corridor (beyond the two half widths)
 RELEVANT_LAT = 7.5  # [m] agents farther from a centreline than this are ignored for it
 RELEVANT_BEHIND = 30.0  # [m] ... or farther behind the ego's station than this
 RELEVANT_AHEAD = 60.0  # [m] ... or farther ahead than the ego can reach in the horizon plus this
-FORECAST_RADIUS = 160.0  # [m] agents farther from the ego are not forecast
-LANE_TAU = 0.8  # [s] time constant of a forecast agent's return to its lane centre
 
-# -- longitudinal model (IDM / ACC) -----------------------------------------------------------
-A_MAX = 3.0  # [m/s2] IDM maximum acceleration
-B_COMFORT = 3.0  # [m/s2] IDM comfortable deceleration
-B_MAX = 8.0  # [m/s2] hardest braking the ego can do (Scenario.ACCEL_RANGE)
+# -- speeds (the IDM / ACC model itself is in expert_rollout) ---------------------------------
 B_EMERGENCY = 7.5  # [m/s2] emergency stop proposal
-IDM_DELTA = 4  # [-] (hard-wired as r2 * r2 in the loop)
-IDM_HEADWAY = 1.3  # [s]
-IDM_S0 = 3.0  # [m] jam distance (bumper to bumper)
 A_LAT_MAX = 4.5  # [m/s2] lateral acceleration bound that caps speed on curves
 CURVE_DECEL = 2.0  # [m/s2] deceleration assumed when slowing for a curve or a limit ahead
-AGENT_BRAKE_MIN = 0.5  # [m/s2] leaders braking harder than this are forecast to keep braking
-AGENT_ACCEL_MIN = 0.5  # [m/s2] agents accelerating harder than this keep accelerating ...
-AGENT_ACCEL_S = 2.0  # [s] ... for at most this long (and up to their target speed)
-GIVE_WAY_FACTOR = (
-    1.5  # [-] a braking agent that can stop at its lane end braking < this x its decel does
-)
-GIVE_WAY_MIN_ROOM = 5.0  # [m] ... unless it is already this close to its lane end (it goes on)
-SIDE_MERGE_DH = (
-    0.2  # [rad] a lane joining the ego's path this much more sharply than the ego's is a side road
-)
-GIVE_WAY_TIME_S = (
-    2.0  # [s] side-road traffic gives way to an ego this close (in time) to the merge node
-)
-DEFAULT_LIMIT = 20.0  # [m/s] speed limit of a lane without one
 
 # -- scoring ----------------------------------------------------------------------------------
 W_PROGRESS, W_TTC, W_COMFORT, W_ROUTE = 5.0, 5.0, 2.0, 3.0
@@ -140,248 +115,6 @@ class ExpertDecision:
     critical: bool = False  # brakes harder than 3 m/s2 within the plan or leaves a blocked lane
 
 
-# ---------------------------------------------------------------------------------------------
-# Road network geometry, cached per RoadNetwork
-
-
-def _lane_s_samples(lane, n: int) -> np.ndarray:
-    return np.array([0.0, lane.length]) if n == 2 else np.linspace(0.0, lane.length, n)
-
-
-class _NetworkCache:
-    """Sampled lane centrelines and lane connectivity of one highway-env RoadNetwork."""
-
-    def __init__(self, network) -> None:
-        self.network = network
-        self.points: dict = {}  # lane_index -> [n, 2] samples along the centreline
-        self.successors: dict = {}  # (lane_index, next_road) -> [lane ids]
-        self.costs: dict = {}  # route roads -> per-road arrays of lane changes still needed
-        self.paths: dict = {}  # lane sequence -> its polyline from the first lane's start (lane_path)
-
-    def lane_points(self, index) -> np.ndarray:
-        pts = self.points.get(index)
-        if pts is None:
-            lane = self.network.get_lane(index)
-            if type(lane).__name__ == "StraightLane":
-                n = 2
-            else:
-                n = max(2, int(np.ceil(lane.length / BRANCH_DS)) + 1)
-            pts = np.array([lane.position(si, 0.0) for si in _lane_s_samples(lane, n)])
-            self.points[index] = pts
-        return pts
-
-    def lane_path(self, lanes: tuple) -> dict:
-        """A lane sequence's polyline from its first lane's start, for ``_agent_path`` (cached).
-
-        The raw points (the first lane's samples at ``stations``, then ``_sequence_tail``), the
-        deduplicated polyline (x, y) with per-segment lengths and headings, and each raw point's
-        index in it (``index``, -1 where dropped as a near-duplicate, as ``_sequence_points`` does).
-        """
-        path = self.paths.get(lanes)
-        if path is None:
-            first = self.network.get_lane(lanes[0])
-            pts0 = self.lane_points(lanes[0])
-            raw = np.vstack([pts0, *_sequence_tail(self, lanes, pts0[-1])])
-            keep = np.concatenate([[True], np.linalg.norm(np.diff(raw, axis=0), axis=1) > 1e-6])
-            pts = raw[keep]
-            path = dict(
-                stations=_lane_s_samples(first, len(pts0)),
-                index=np.where(keep, np.cumsum(keep) - 1, -1),
-                x=pts[:, 0].copy(),
-                y=pts[:, 1].copy(),
-                seg=np.linalg.norm(np.diff(pts, axis=0), axis=1),
-                seg_h=_seg_headings(pts),
-                end_dir=_end_dir(pts[-1], pts[-2]) if len(pts) >= 2 else None,
-            )
-            self.paths[lanes] = path
-        return path
-
-    def lane_successors(self, index, next_road, strict: bool = True) -> list[int]:
-        """Lanes of ``next_road`` continuing lane ``index``: its end meets their start, closest both ways.
-
-        highway-env joins roundabout pieces loosely (gaps of ~5.6 m), so "meets" is "closest, < 8 m".
-        ``strict=False`` (traffic forecasts): the closest lane of ``next_road``, as highway-env's
-        vehicles do (they leave the roundabout from the inner lane, across the outer one).
-        """
-        if not strict:
-            succ = self.lane_successors(index, next_road)
-            if succ:
-                return succ
-            key = (index, next_road, "loose")
-            succ = self.successors.get(key)
-            if succ is None:
-                net = self.network
-                succ = []
-                if next_road[0] == index[1] and next_road[1] in net.graph.get(index[1], {}):
-                    end = net.get_lane(index).position(net.get_lane(index).length, 0.0)
-                    there = net.graph[index[1]][next_road[1]]
-                    d = [float(np.hypot(*(lane.position(0.0, 0.0) - end))) for lane in there]
-                    if min(d) < 12.0:
-                        succ = [int(np.argmin(d))]
-                self.successors[key] = succ
-            return succ
-        key = (index, next_road)
-        succ = self.successors.get(key)
-        if succ is None:
-            net = self.network
-            _from, _to, i = index
-            succ = []
-            if next_road[0] == _to and next_road[1] in net.graph.get(_to, {}):
-                here = net.graph[_from][_to]
-                there = net.graph[_to][next_road[1]]
-                ends = np.array([lane.position(lane.length, 0.0) for lane in here])
-                starts = np.array([lane.position(0.0, 0.0) for lane in there])
-                d = np.linalg.norm(ends[:, None, :] - starts[None, :, :], axis=-1)  # [here, there]
-                i = 0 if i is None else i
-                for j in range(len(there)):
-                    if (
-                        d[i, j] <= d[i].min() + 0.5
-                        and d[i, j] <= d[:, j].min() + 0.5
-                        and d[i, j] < 8.0
-                    ):
-                        succ.append(j)
-            self.successors[key] = succ
-        return succ
-
-    def route_costs(self, roads: tuple) -> list[np.ndarray]:
-        """Per route road, per lane: lane changes still needed to stay on the route (inf: never)."""
-        costs = self.costs.get(roads)
-        if costs is None:
-            net = self.network
-            n = len(roads)
-            costs = [None] * n
-            for k in range(n - 1, -1, -1):
-                n_lanes = len(net.graph[roads[k][0]][roads[k][1]])
-                if k == n - 1:
-                    conn = np.zeros(n_lanes)
-                else:
-                    conn = np.full(n_lanes, np.inf)
-                    for i in range(n_lanes):
-                        succ = self.lane_successors((*roads[k], i), roads[k + 1])
-                        if succ:
-                            conn[i] = min(costs[k + 1][j] for j in succ)
-                ids = np.arange(n_lanes)
-                costs[k] = np.min(np.abs(ids[:, None] - ids[None, :]) + conn[None, :], axis=1)
-            self.costs[roads] = costs
-        return costs
-
-
-_CACHES: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
-
-
-def _cache_for(network) -> _NetworkCache:
-    cache = _CACHES.get(network)
-    if cache is None:
-        cache = _NetworkCache(network)
-        _CACHES[network] = cache
-    return cache
-
-
-def _sequence_start(lane, s0: float) -> np.ndarray:
-    """World point at station ``s0`` of a sequence's first lane (on its backward extension if < 0)."""
-    if s0 < 0:
-        h = lane.heading_at(0.0)
-        return lane.position(0.0, 0.0) + s0 * np.array([np.cos(h), np.sin(h)])
-    return lane.position(min(s0, lane.length), 0.0)
-
-
-def _sequence_tail(cache: _NetworkCache, lanes, prev_end: np.ndarray) -> list[np.ndarray]:
-    """Point chunks of ``lanes[1:]``, each from where the previous chunk ended (chords over gaps)."""
-    net = cache.network
-    chunks = []
-    for index in lanes[1:]:
-        lane = net.get_lane(index)
-        pts = cache.lane_points(index)
-        s_start = lane.local_coordinates(prev_end)[0]
-        if s_start > 0.5:  # overlapping lanes: skip the part already covered
-            s_start = min(s_start, lane.length)
-            pts = np.vstack(
-                [lane.position(s_start, 0.0)[None], pts[_lane_s_samples(lane, len(pts)) > s_start]]
-            )
-        chunks.append(pts)
-        prev_end = pts[-1]
-    return chunks
-
-
-def _sequence_points(cache: _NetworkCache, lanes: list, s0: float) -> np.ndarray:
-    """World points along a lane sequence from station ``s0`` on the first lane (chords over gaps)."""
-    first = cache.network.get_lane(lanes[0])
-    pts0 = cache.lane_points(lanes[0])
-    start = _sequence_start(first, s0)
-    head = pts0[_lane_s_samples(first, len(pts0)) > s0]
-    tail = _sequence_tail(cache, lanes, head[-1] if len(head) else start)
-    pts = np.vstack([start[None], head, *tail])
-    seg = np.linalg.norm(np.diff(pts, axis=0), axis=1)
-    return pts[np.concatenate([[True], seg > 1e-6])]
-
-
-def _arc(points: np.ndarray) -> np.ndarray:
-    return np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(points, axis=0), axis=1))])
-
-
-def _end_dir(last: np.ndarray, before: np.ndarray) -> np.ndarray:
-    """Unit direction of a polyline's last segment (its straight extension)."""
-    d = last - before
-    return d / max(float(np.hypot(*d)), 1e-9)
-
-
-def _seg_headings(points: np.ndarray) -> np.ndarray:
-    """Heading [N-1] of each segment of a polyline."""
-    seg = np.diff(points, axis=0)
-    return np.arctan2(seg[:, 1], seg[:, 0])
-
-
-def _along_xy(x: np.ndarray, y: np.ndarray, arc: np.ndarray, end_dir: np.ndarray, s) -> np.ndarray:
-    """xy [N,2] at arc lengths ``s`` on the polyline (x, y), extended straight along ``end_dir``."""
-    xy = np.empty((len(s), 2))
-    xy[:, 0] = np.interp(s, arc, x)
-    xy[:, 1] = np.interp(s, arc, y)
-    xy += np.maximum(s - arc[-1], 0.0)[:, None] * end_dir
-    return xy
-
-
-def _seg_value(values: np.ndarray, arc: np.ndarray, s: np.ndarray) -> np.ndarray:
-    """Per-segment ``values`` of the segments holding arc lengths ``s`` (the first one before the
-    start, the last one past the end): ``values[clip(searchsorted(arc, s, "right") - 1, 0, n - 1)]``."""
-    return values[np.searchsorted(arc[1:-1], s, side="right")]
-
-
-def _along(points: np.ndarray, arc: np.ndarray, s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """xy [N,2] and heading [N] at arc lengths ``s`` on a polyline, extended straight past its end."""
-    xy = _along_xy(points[:, 0], points[:, 1], arc, _end_dir(points[-1], points[-2]), s)
-    return xy, _seg_value(_seg_headings(points), arc, s)
-
-
-def _agent_path(cache: _NetworkCache, lanes: tuple, s0: float, s: np.ndarray):
-    """``_along(pts, _arc(pts), s)`` for ``pts = _sequence_points(cache, lanes, s0)``, or None when
-    ``pts`` has fewer than 2 points.
-
-    Slices the lane sequence's cached polyline (``_NetworkCache.lane_path``) at ``s0`` instead of
-    rebuilding it: the same points, segment lengths and headings, so the same result bit for bit.
-    Rebuilds where the slice's first point is one ``_sequence_points`` would drop.
-    """
-    path = cache.lane_path(lanes)
-    j = int(np.searchsorted(path["stations"], s0, side="right"))  # first raw point beyond s0
-    m = int(path["index"][j]) if j < len(path["index"]) else -1  # ... in the deduplicated polyline
-    if m >= 0:
-        x, y = path["x"], path["y"]
-        start = _sequence_start(cache.network.get_lane(lanes[0]), s0)
-        dx, dy = x[m] - start[0], y[m] - start[1]
-        seg0 = np.sqrt(dx * dx + dy * dy)
-        if seg0 > 1e-6:
-            arc = np.concatenate(([0.0, seg0], path["seg"][m:])).cumsum()
-            end_dir = (
-                path["end_dir"] if len(x) - m >= 2 else _end_dir(np.array([x[m], y[m]]), start)
-            )
-            x, y = np.concatenate(([start[0]], x[m:])), np.concatenate(([start[1]], y[m:]))
-            seg_h = np.concatenate(([np.arctan2(dy, dx)], path["seg_h"][m:]))
-            return _along_xy(x, y, arc, end_dir, s), _seg_value(seg_h, arc, s)
-    pts = _sequence_points(cache, lanes, s0)
-    if len(pts) < 2:
-        return None
-    return _along(pts, _arc(pts), s)
-
-
 def _gradient(f: np.ndarray, dx: float = 1.0) -> np.ndarray:
     """``np.gradient(f, dx, axis=1)`` (uniform spacing, first-order edges), without its overhead."""
     out = np.empty_like(f)
@@ -421,105 +154,438 @@ def _boxes_overlap(dx, dy, h1, h2, l1, w1, l2, w2) -> np.ndarray:
     return ~sep
 
 
-def _idm_rollout(v0: float, wall, a_hi, path_d, inv_v_des, agents=None):
-    """Every proposal driven N_SIM steps of SIM_DT with IDM (ACC variant) behind its leader.
+# ---------------------------------------------------------------------------------------------
+# The stages of one replan (``Expert.plan``): what each step hands on, and its pure pieces
 
-    wall [P]: station of a standing obstacle (dead end, yield line); a_hi [P]: acceleration cap;
-    path_d, inv_v_des [P, K]: lateral offset of the path and 1 / desired speed at each station
-    (BRANCH_DS apart); agents: None or the forecasts along each proposal [P, A, T + 1]: station,
-    station of the rear bumper less half the ego, lateral offset, corridor half width (< 0 where
-    never a leader) and speed along the path.
-    Returns station, speed [P, T + 1], acceleration, gap to the leader (or wall), closing speed [P, T].
-    """
-    n_p, n_k = path_d.shape
-    n_a = 0 if agents is None else agents[0].shape[1]
-    # leader candidates, time-major [5, T + 1, P, 1 + A] (contiguous per step); column 0 is the
-    # wall: a standing leader, always ahead and overlapping (argmin takes the first of equal gaps,
-    # so a tie goes to the wall, as does "an agent only leads when it is closer than the wall")
-    cand = np.empty((5, N_SIM + 1, n_p, 1 + n_a))
-    for c, wall_value in zip(cand, (np.inf, wall, 0.0, np.inf, 0.0), strict=True):
-        c[..., 0] = wall_value
-    if agents is not None:
-        for c, x in zip(cand, agents, strict=True):
-            c[..., 1:] = x.transpose(2, 0, 1)
-    cand_s, cand_gap, cand_lat, cand_half, cand_vs = cand
-    no_gap = np.full((n_p, 1 + n_a), np.inf)
-    row_a = np.arange(n_p) * (1 + n_a)  # row offsets into a flattened [P, 1 + A] step
-    table = np.stack([path_d, inv_v_des], axis=-1).reshape(-1, 2)  # [P*K, 2]: one gather a step
-    row_k = np.arange(n_p) * n_k
-    # the model's constants as [P] vectors: numpy takes array operands faster than Python scalars
-    consts = np.array(
-        [
-            0.0,
-            1.0,
-            0.1,
-            A_MAX,
-            -B_COMFORT,
-            IDM_S0,
-            IDM_HEADWAY,
-            1.0 / (2.0 * np.sqrt(A_MAX * B_COMFORT)),
-            -0.5,
-            B_COMFORT,
-            1 / B_COMFORT,
-            -1.0 / SIM_DT,
-            -B_MAX,
-            SIM_DT,
-            0.5 * SIM_DT,
-        ]
-    )
-    (
-        zero,
-        one,
-        gap_min,
-        a_max,
-        free_min,
-        jam,
-        headway,
-        inv_2sab,
-        cah,
-        b_comf,
-        inv_b_comf,
-        stop,
-        b_max,
-        dt,
-        half_dt,
-    ) = np.repeat(consts[:, None], n_p, axis=1)
-    s_e = np.zeros((N_SIM + 1, n_p))
-    v_e = np.zeros((N_SIM + 1, n_p))
-    v_e[0] = v0
-    a_e, gap_t, dv_t = (np.empty((N_SIM, n_p)) for _ in range(3))
-    for t in range(N_SIM):
-        s, v = s_e[t], v_e[t]
-        ki = np.minimum((s * (1.0 / BRANCH_DS)).astype(np.intp), n_k - 1)
-        d_now, inv_vdes = table.take(ki + row_k, axis=0).T
-        # leader: nearest candidate ahead overlapping the ego's current lateral offset
-        sc = s[:, None]
-        ahead = cand_s[t] > sc
-        ahead &= np.abs(cand_lat[t] - d_now[:, None]) < cand_half[t]
-        g = np.where(ahead, cand_gap[t] - sc, no_gap)
-        ia = g.argmin(axis=1) + row_a
-        gap = g.take(ia)
-        dv = np.subtract(v, cand_vs[t].take(ia), out=dv_t[t])
-        gap_t[t] = gap
-        inv_gap = one / np.maximum(gap, gap_min)  # 0 on a free road
-        # IDM: free-road term (capped braking above the desired speed) + interaction
-        r2 = v * inv_vdes
-        r2 *= r2
-        free = np.maximum(a_max - a_max * r2 * r2, free_min)  # IDM_DELTA = 4
-        s_star = jam + np.maximum(v * (headway + dv * inv_2sab), zero)
-        a_idm = free - a_max * (s_star * inv_gap) ** 2
-        # ACC model (Kesting et al. 2010, coolness 1): no over-braking where the constant-
-        # acceleration heuristic (leader at constant speed) finds the situation uncritical
-        a_cah = np.maximum(dv, zero) ** 2 * (cah * inv_gap)
-        acc = np.where(
-            a_idm >= a_cah, a_idm, a_cah + b_comf * np.tanh((a_idm - a_cah) * inv_b_comf)
+
+@dataclass
+class _Lanes:
+    """Step 1: the target lanes (L, the ego's first) and their centrelines (K stations)."""
+
+    roads: tuple  # the route's roads
+    k: int  # index of the ego's road in them
+    costs: list  # per route road, per lane: lane changes still needed (route_costs)
+    cur_index: tuple  # the ego's lane
+    cur_id: int  # ... its id on roads[k]
+    cur_cost: float  # ... and the lane changes it still needs
+    targets: list  # [L] target lane ids on roads[k], cur_id first
+    cent: np.ndarray  # [L, K, 2] centrelines ahead along the route
+    c_head: np.ndarray  # [L, K] [rad] their headings
+    limits: np.ndarray  # [L, K] [m/s] speed limits
+    v_allow: np.ndarray  # [L, K] [m/s] allowed speed (limit and curvature, previewed)
+    dead: np.ndarray  # [L] [m] station of the dead end (inf: none)
+    d0s: list  # [L] [m] the ego's lateral offset from each centreline
+    e0s: list  # [L] [rad] ... and its heading error
+    junction: float  # [m] station of the next junction node on the ego's lane
+
+
+@dataclass
+class _Agents:
+    """Step 2: the forecast agents that matter (A) in each centreline's Frenet frame."""
+
+    # [L, A, T] unless noted; None when n == 0 (nothing to avoid)
+    objs: list  # every forecast road object
+    n: int  # agents kept
+    keep: np.ndarray | None = None  # [A] their indices in objs
+    s: np.ndarray | None = None  # [m] station
+    lat: np.ndarray | None = None  # [m] lateral offset
+    vs: np.ndarray | None = None  # [m/s] speed along the centreline
+    ext_s: np.ndarray | None = None  # [m] half extent of the footprint along the centreline
+    ext_l: np.ndarray | None = None  # [m] ... and across it
+    phi: np.ndarray | None = None  # [rad] heading relative to the centreline
+    kr: np.ndarray | None = None  # nearest centreline sample
+    relevant: np.ndarray | None = None  # near enough to matter
+    angled: np.ndarray | None = None  # moving at an angle to the centreline
+    crossing: np.ndarray | None = None  # ... and not merging into it (crossing it)
+    speed: np.ndarray | None = None  # [A, T] [m/s]
+    length: np.ndarray | None = None  # [A] [m]
+    width: np.ndarray | None = None  # [A] [m]
+    in_ego_lane: np.ndarray | None = None  # [A] in the ego's lane (or one leading into it) now
+
+
+@dataclass
+class _Branches:
+    """Lateral branches (B): a target lane and a blend from the ego's pose into its centreline."""
+
+    lane: np.ndarray  # [B] index into the targets
+    d: np.ndarray  # [B, K] [m] lateral offset from the target centreline
+    dd: np.ndarray  # [B, K] its slope along the centreline
+    evasive: list  # [B] the short (evasive) blend
+
+
+@dataclass
+class _Proposals:
+    """Step 3: the proposals (P): a branch and a speed fraction, a yield stop, an emergency stop."""
+
+    branch: np.ndarray  # [P] index into the branches
+    frac: np.ndarray  # [P] speed fraction of the limit
+    emerg: np.ndarray  # [P] the emergency stop (the last)
+    yield_: np.ndarray  # [P] the yield stop (just before it, when there is one)
+    lane: np.ndarray  # [P] index into the targets
+    pd: np.ndarray  # [P, K] [m] lateral offset of the path from the target centreline
+    row_k: np.ndarray  # [P] row offsets into flattened [P, K] tables
+    route_gain: np.ndarray  # [P] lane changes gained toward the route (> 0: toward it)
+    v_des: np.ndarray  # [P, K] [m/s] desired speed
+    wall: np.ndarray  # [P] [m] ego centre station of a standing obstacle (dead end, yield line)
+    a_hi: np.ndarray  # [P] [m/s2] acceleration cap
+
+
+@dataclass
+class _AgentsAlong:
+    """The kept agents in each proposal's target frame [P, A, T] (``_Agents`` rows by lane)."""
+
+    s: np.ndarray  # [m] station
+    lat: np.ndarray  # [m] lateral offset
+    vs: np.ndarray  # [m/s] speed along the path
+    ext_s: np.ndarray  # [m] half extents along ...
+    ext_l: np.ndarray  # [m] ... and across the path
+    rel: np.ndarray  # relevant
+    cross: np.ndarray  # crossing
+    half: np.ndarray  # [m] IDM corridor half width (-1: never a leader)
+
+
+@dataclass
+class _Rollout:
+    """Every proposal simulated (``idm_rollout``): [P, T + 1] states, [P, T] the rest."""
+
+    s: np.ndarray  # [m] station
+    v: np.ndarray  # [m/s] speed
+    a: np.ndarray  # [m/s2] acceleration
+    gap: np.ndarray  # [m] gap to the leader (or wall)
+    dv: np.ndarray  # [m/s] closing speed
+
+
+@dataclass
+class _EgoAlong:
+    """The ego along each proposal [P, T + 1], for the collision checks."""
+
+    ke: np.ndarray  # nearest centreline sample
+    d: np.ndarray  # [m] lateral offset
+    psi: np.ndarray  # [rad] heading relative to the centreline
+    ext_s: np.ndarray  # [m] half extents of the footprint along ...
+    ext_l: np.ndarray  # [m] ... and across the centreline
+
+
+@dataclass
+class _Gaps:
+    """Agents less the ego along each proposal [P, A, T], for the collision checks."""
+
+    ds: np.ndarray  # [m] station
+    dl: np.ndarray  # [m] lateral offset
+    abs_dl: np.ndarray  # [m] |dl|
+    reach_l: np.ndarray  # [m] lateral distance at which the footprints touch
+
+
+@dataclass
+class _Scores:
+    """Step 4's score [P] and its terms (kept for debug)."""
+
+    score: np.ndarray
+    prog: np.ndarray
+    ttc: np.ndarray
+    comfort: np.ndarray
+    route: np.ndarray
+
+
+def _allowed_speed(cent: np.ndarray, limits: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Centreline headings and the speed [L, K] limit and curvature allow, slowing down ahead."""
+    s_grid = _STATIONS  # [K]
+    tang = _gradient(cent)
+    c_head = _unwrap(np.arctan2(tang[..., 1], tang[..., 0]))  # [L, K]
+    curv = _circular_mean3(_gradient(c_head) / BRANCH_DS)
+    # allowed speed from the limit and the curvature, previewed with a comfortable deceleration
+    v_cap = np.minimum(limits, np.sqrt(A_LAT_MAX / np.maximum(np.abs(curv), 1e-4)))
+    v2 = v_cap**2 + 2 * CURVE_DECEL * s_grid
+    v_allow = np.sqrt(
+        np.maximum(
+            np.minimum.accumulate(v2[:, ::-1], axis=1)[:, ::-1] - 2 * CURVE_DECEL * s_grid, 0.0
         )
-        acc = np.maximum(
-            np.minimum(acc, a_hi), np.maximum(v * stop, b_max), out=a_e[t]
-        )  # never reverse
-        v_next = np.add(v, acc * dt, out=v_e[t + 1])
-        np.add(s, (v + v_next) * half_dt, out=s_e[t + 1])
-    return s_e.T, v_e.T, a_e.T, gap_t.T, dv_t.T
+    )
+    return c_head, v_allow
+
+
+def _relevant(a_s, a_lat, phi, a_len, a_wid, lanes: _Lanes, v0, ego_len, ego_wid) -> np.ndarray:
+    """Agents [L, A, T] near enough to a centreline to matter, less any overlapping the ego now."""
+    s_reach = v0 * HORIZON_S + 0.5 * A_MAX * HORIZON_S**2 + RELEVANT_AHEAD
+    relevant = (np.abs(a_lat) < RELEVANT_LAT) & (a_s > -RELEVANT_BEHIND) & (a_s < s_reach)
+    # an agent overlapping the ego now (a crash in progress) cannot be avoided: ignore it
+    overlap_now = _boxes_overlap(
+        a_s[..., 0],
+        a_lat[..., 0] - np.array(lanes.d0s)[:, None],
+        np.array(lanes.e0s)[:, None],
+        phi[..., 0],
+        ego_len / 2,
+        ego_wid / 2,
+        a_len[None] / 2,
+        a_wid[None] / 2,
+    )  # [L, A]
+    relevant &= ~overlap_now[:, :, None]
+    return relevant
+
+
+def _conflict_zones(ag: _Agents, lanes: _Lanes, ego_len, ego_wid) -> tuple[np.ndarray, float]:
+    """Where the ego must not stop [L, K], and the first crossing conflict on its lane (yield)."""
+    # conflict zones: ego-centre stations of each target centreline where the ego would overlap
+    # an agent that crosses or merges at an angle, at any time of the horizon (no stopping there)
+    n_l, n_k = lanes.cent.shape[:2]
+    yield_s = np.inf  # first station of the ego's lane that a crossing agent will occupy
+    zone = np.zeros((n_l, n_k), bool)
+    if ag.n:
+        a_s, ext_s = ag.s, ag.ext_s
+        on_path = (
+            ag.angled & ag.relevant & (np.abs(ag.lat) < ag.ext_l + ego_wid / 2 + CORRIDOR_MARGIN)
+        )  # [L, A, T]
+        il, ia_, it = np.nonzero(on_path)
+        if il.size:
+            lo = np.floor((a_s[il, ia_, it] - ext_s[il, ia_, it] - ego_len / 2) / BRANCH_DS)
+            hi = np.ceil((a_s[il, ia_, it] + ext_s[il, ia_, it] + ego_len / 2) / BRANCH_DS)
+            lo, hi = (np.minimum(np.maximum(x, 0), n_k).astype(np.intp) for x in (lo, hi))
+            marks = np.zeros((n_l, n_k + 1))
+            np.add.at(marks, (il, lo), 1.0)
+            np.add.at(marks, (il, hi), -1.0)
+            zone = np.cumsum(marks, axis=1)[:, :n_k] > 0.5
+        conflict = np.where(on_path[0] & (a_s[0] > 0), a_s[0] - ext_s[0], np.inf)
+        yield_s = float(conflict.min()) if conflict.size else np.inf
+    return zone, yield_s
+
+
+def _ego_lane_blocked(ag: _Agents, v0, ego_wid) -> bool:
+    """The ego's lane is blocked: a slow or static agent ahead in it within reach."""
+    if not ag.n:
+        return False
+    a_s, ext_l = ag.s, ag.ext_l
+    in_lane0 = ag.relevant[0, :, 0] & (np.abs(ag.lat[0, :, 0]) < ext_l[0, :, 0] + ego_wid / 2)
+    ahead0 = in_lane0 & (a_s[0, :, 0] > 0) & (a_s[0, :, 0] < v0 * HORIZON_S + 30.0)
+    return bool(np.any(ahead0 & (ag.speed[:, 0] < BLOCKED_SPEED)))
+
+
+def _lateral_branches(lanes: _Lanes, cur_blocked: bool, v0) -> _Branches:
+    """Step 2: smooth blends d(s) [B, K] from the ego's pose into each target lane's centreline."""
+    # a keep blend on the ego's lane; a lane change, and an evasive one when its lane is blocked
+    s_grid = _STATIONS
+    cur_id, d0s, e0s = lanes.cur_id, lanes.d0s, lanes.e0s
+    branch_lane, branch_d, branch_evasive = [], [], []
+    for li, j in enumerate(lanes.targets):
+        if j == cur_id:
+            blends = [(KEEP_BLEND_TIME, False)]
+        else:
+            blends = [(LANE_CHANGE_TIME, False)] + (
+                [(EVASIVE_CHANGE_TIME, True)] if cur_blocked else []
+            )
+        n_over = abs(j - cur_id)
+        for tb, evasive in blends:
+            length = max(BLEND_MIN, v0 * tb) * (1.0 if n_over <= 1 else DOUBLE_CHANGE_STRETCH)
+            u = np.minimum(s_grid / length, 1.0)
+            u2, u3 = u**2, u**3
+            h00 = 2 * u3 - 3 * u2 + 1
+            h10 = u3 - 2 * u2 + u
+            branch_lane.append(li)
+            branch_d.append(d0s[li] * h00 + length * np.tan(min(max(e0s[li], -0.5), 0.5)) * h10)
+            branch_evasive.append(evasive)
+    branch_d = np.stack(branch_d)  # [B, K]
+    return _Branches(
+        np.array(branch_lane), branch_d, _gradient(branch_d, BRANCH_DS), branch_evasive
+    )
+
+
+def _proposals(lanes: _Lanes, branches: _Branches, yield_s: float, ego_len) -> _Proposals:
+    """Step 3: branch x speed fraction, a yield stop and an emergency stop, ready to simulate."""
+    fr = np.array(SPEED_FRACTIONS)
+    n_b = len(branches.lane)
+    n_k = lanes.cent.shape[1]
+    # a yield proposal (stop before the first crossing conflict) when there is one
+    n_yield = int(np.isfinite(yield_s))
+    p_branch = np.concatenate([np.repeat(np.arange(n_b), len(fr)), [0] * n_yield, [0]]).astype(
+        np.intp
+    )
+    p_frac = np.concatenate([np.tile(fr, n_b), [1.0] * n_yield, [0.0]])
+    p_emerg = np.zeros(len(p_branch), bool)
+    p_emerg[-1] = True
+    p_yield = np.zeros(len(p_branch), bool)
+    p_yield[len(p_branch) - 1 - n_yield : len(p_branch) - 1] = True
+    n_p = len(p_branch)
+    rows = np.arange(n_p)
+    p_lane = branches.lane[p_branch]
+    pd = branches.d[p_branch]  # [P, K]
+    tgt_route_gain = (
+        lanes.cur_cost - lanes.costs[lanes.k][np.array(lanes.targets)[p_lane]]
+    )  # > 0: toward the route
+    v_des_tab = np.minimum(p_frac[:, None] * lanes.limits[p_lane], lanes.v_allow[p_lane])  # [P, K]
+    wall = lanes.dead[p_lane] - ego_len / 2  # [P] ego centre station where it hits the dead end
+    # the yield stop: before the first crossing conflict, and before the junction node ahead
+    # when the conflict lies beyond it (stop where the ego blocks nobody and everybody sees it)
+    junction = lanes.junction
+    y_wall = yield_s - ego_len / 2 - YIELD_MARGIN
+    if yield_s >= junction:
+        y_wall = min(y_wall, junction - ego_len / 2 - JUNCTION_MARGIN)
+    wall = np.where(p_yield, np.minimum(wall, y_wall), wall)
+    row_k = rows * n_k  # row offsets into the flattened [P, K] tables
+    a_hi = np.where(p_emerg, -B_EMERGENCY, A_MAX)  # the emergency stop brakes at B_EMERGENCY
+    return _Proposals(
+        p_branch, p_frac, p_emerg, p_yield, p_lane, pd, row_k, tgt_route_gain, v_des_tab, wall, a_hi
+    )
+
+
+def _agents_along(ag: _Agents, props: _Proposals, ego_wid) -> _AgentsAlong | None:
+    """The agents in each proposal's frame, with the IDM corridor half width (None: no agents)."""
+    if not ag.n:
+        return None
+    p_lane = props.lane
+    P_s = ag.s[p_lane]  # [P, A, T]
+    P_lat = ag.lat[p_lane]
+    P_vs = ag.vs[p_lane]
+    P_exts, P_extl = ag.ext_s[p_lane], ag.ext_l[p_lane]
+    P_rel, P_cross = ag.relevant[p_lane], ag.crossing[p_lane]
+    # corridor half width; -1 where irrelevant, so the test fails
+    P_half = np.where(P_rel, P_extl + ego_wid / 2 + CORRIDOR_MARGIN, -1.0)
+    # ... and only agents the ego still overlaps laterally when it reaches their station
+    d_there = props.pd.take(ag.kr[p_lane] + props.row_k[:, None, None])
+    P_half = np.where(np.abs(P_lat - d_there) < P_half, P_half, -1.0)
+    return _AgentsAlong(P_s, P_lat, P_vs, P_exts, P_extl, P_rel, P_cross, P_half)
+
+
+def _simulate(props: _Proposals, along: _AgentsAlong | None, v0, ego_len) -> _Rollout:
+    """Every proposal driven over the horizon with IDM behind its leader (``idm_rollout``)."""
+    agents = (
+        (along.s, along.s - along.ext_s - ego_len / 2, along.lat, along.half, along.vs)
+        if along is not None
+        else None
+    )
+    return _Rollout(
+        *idm_rollout(
+            v0, props.wall, props.a_hi, props.pd, 1.0 / np.maximum(props.v_des, 0.1), agents
+        )
+    )
+
+
+def _ego_along(
+    roll: _Rollout, props: _Proposals, branches: _Branches, ego_len, ego_wid
+) -> _EgoAlong:
+    """The ego's place, heading and footprint along each proposal's path, at every step."""
+    n_k = branches.d.shape[1]
+    ke = np.minimum(np.rint(roll.s / BRANCH_DS).astype(np.intp), n_k - 1)  # [P, T]
+    d_e = props.pd.take(ke + props.row_k[:, None])
+    psi = np.arctan(branches.dd.take(ke + (props.branch * n_k)[:, None]))
+    cos_psi, sin_psi = np.abs(np.cos(psi)), np.abs(np.sin(psi))
+    e_ext_s = 0.5 * (ego_len * cos_psi + ego_wid * sin_psi)
+    e_ext_l = 0.5 * (ego_len * sin_psi + ego_wid * cos_psi)
+    return _EgoAlong(ke, d_e, psi, e_ext_s, e_ext_l)
+
+
+def _contacts(
+    ag: _Agents, along: _AgentsAlong, props, eg: _EgoAlong, gaps: _Gaps, ego_len, ego_wid
+):
+    """At-fault contacts [P, A, T]: overlapping footprints, unless first hit from behind."""
+    n_p, n_a = len(props.branch), ag.n
+    ds_, dl_, abs_dl, reach_l = gaps.ds, gaps.dl, gaps.abs_dl, gaps.reach_l
+    # footprints overlap: bounding boxes in the Frenet frame, then exact oriented boxes
+    cand = (np.abs(ds_) < along.ext_s + eg.ext_s[:, None, :] + MARGIN_LON) & (
+        abs_dl < reach_l + MARGIN_LAT
+    )
+    cand &= along.rel
+    fault = np.zeros_like(cand)  # [P, A, T]
+    ip, ia, it = np.nonzero(cand)
+    if ip.size:
+        hit = np.zeros_like(cand)
+        hit[ip, ia, it] = _boxes_overlap(
+            ds_[ip, ia, it],
+            dl_[ip, ia, it],
+            eg.psi[ip, it],
+            ag.phi[props.lane[ip], ia, it],
+            ego_len / 2 + MARGIN_LON,
+            ego_wid / 2 + MARGIN_LAT,
+            ag.length[ia] / 2,
+            ag.width[ia] / 2,
+        )
+        # at fault unless hit from behind by an agent moving along the ego's path (crossing
+        # traffic always counts; cutting in front of traffic is judged below), judged at
+        # first contact (a forecast agent drives on through the ego afterwards)
+        first_hit = np.argmax(hit, axis=2).ravel() + (N_SIM + 1) * np.arange(n_p * n_a)  # flat
+        rear_first = (ds_.take(first_hit) < -0.5 * ego_len) & ~along.cross.take(first_hit)
+        fault = hit & ~rear_first.reshape(n_p, n_a, 1)
+    return fault
+
+
+def _crossing_buffers(along: _AgentsAlong, roll: _Rollout, eg: _EgoAlong) -> list[np.ndarray]:
+    """Crossing traffic also needs a time gap: ego footprints too close to it in time [P, A, T]."""
+    # per shift: the moving ego's footprint at t overlaps where a crossing agent is
+    # CROSS_AFTER_STEPS later or CROSS_BEFORE_STEPS earlier
+    cross = along.cross & along.rel
+    if not cross.any():
+        return []
+    P_s, P_lat, P_exts, P_extl = along.s, along.lat, along.ext_s, along.ext_l
+    s_e, d_e = roll.s, eg.d
+    t_idx = np.arange(N_SIM + 1)
+    moving = (roll.v > STOPPED_SPEED)[:, None, :]
+    out = []
+    for shift in (CROSS_AFTER_STEPS, -CROSS_BEFORE_STEPS):
+        ts = np.clip(t_idx + shift, 0, N_SIM)
+        near = (
+            np.abs(P_s[:, :, ts] - s_e[:, None, :]) < P_exts[:, :, ts] + eg.ext_s[:, None, :]
+        ) & (np.abs(P_lat[:, :, ts] - d_e[:, None, :]) < P_extl[:, :, ts] + eg.ext_l[:, None, :])
+        out.append(near & cross[:, :, ts] & moving)
+    return out
+
+
+def _cut_ins(ag: _Agents, along: _AgentsAlong, lanes: _Lanes, props, roll: _Rollout, eg, gaps, v0):
+    """New followers the ego cuts in front of too hard [P, A, T] (None: no new follower)."""
+    # a new follower (an agent not in the ego's lane now that the ego moves in front of: lane
+    # change, merge) must not need to brake harder than B_FOLLOWER to stay behind
+    ds_, abs_dl, reach_l = gaps.ds, gaps.abs_dl, gaps.reach_l
+    beside = abs_dl < reach_l
+    behind = beside & (ds_ < 0) & along.rel & ~along.cross & ~ag.in_ego_lane[None, :, None]
+    if not behind.any():
+        return None
+    gap_f = np.maximum(-ds_ - along.ext_s - eg.ext_s[:, None, :], 0.1)
+    closing = np.maximum(along.vs - roll.v[:, None, :], 0.0)
+    # a mandatory lane change toward the route before the ego's lane ends may ask more
+    dead = lanes.dead
+    urgent = np.isfinite(dead[0]) and dead[0] < max(URGENT_DEAD_END_M, URGENT_DEAD_END_S * v0)
+    b_follow = np.where(urgent & (props.route_gain > 0), B_FOLLOWER_URGENT, B_FOLLOWER)[
+        :, None, None
+    ]
+    return behind & ((closing**2 > 2.0 * b_follow * gap_f) | (gap_f < FOLLOWER_GAP))
+
+
+def _undrivable_times(collide_t, roll: _Rollout, props: _Proposals, zone, eg: _EgoAlong):
+    """``collide_t`` [P], set to the horizon for a proposal hitting its wall or stuck in a zone."""
+    wall_hit = roll.s[:, -1] > props.wall
+    collide_t = np.where(wall_hit & ~np.isfinite(collide_t), HORIZON_S, collide_t)
+    # standing (or ending the horizon slow) inside a conflict zone blocks crossing traffic
+    in_zone = zone[props.lane[:, None], eg.ke]  # [P, T]
+    slow = roll.v < ZONE_MIN_SPEED
+    stuck = in_zone & slow
+    stuck[:, 0] = False  # where it is now is not a choice any more
+    stuck_t = np.where(stuck.any(axis=1), np.argmax(stuck, axis=1) * SIM_DT, np.inf)
+    return np.where(
+        ~np.isfinite(collide_t), np.where(np.isfinite(stuck_t), HORIZON_S, np.inf), collide_t
+    )
+
+
+def _waypoints(lanes: _Lanes, branches: _Branches, props, roll: _Rollout, best: int, ego):
+    """The best proposal's first 3 s at 0.2 s, in the ego frame (x, y, heading, speed)."""
+    cent, c_head = lanes.cent, lanes.c_head
+    n_k = cent.shape[1]
+    idx = np.arange(PLAN_STRIDE, _N_PLAN + 1, PLAN_STRIDE)
+    b, li = props.branch[best], branches.lane[props.branch[best]]
+    kf_plan = roll.s[best, idx] / BRANCH_DS
+    k0 = np.minimum(np.maximum(np.floor(kf_plan).astype(np.intp), 0), n_k - 2)
+    w = np.clip(kf_plan - k0, 0.0, 1.0)
+    c_xy = cent[li, k0] * (1 - w)[:, None] + cent[li, k0 + 1] * w[:, None]
+    ch = c_head[li, k0] * (1 - w) + c_head[li, k0 + 1] * w
+    dl = branches.d[b, k0] * (1 - w) + branches.d[b, k0 + 1] * w
+    ddl = branches.dd[b, k0] * (1 - w) + branches.dd[b, k0 + 1] * w
+    plan_world = np.stack(
+        [
+            c_xy[:, 0] - np.sin(ch) * dl,
+            c_xy[:, 1] + np.cos(ch) * dl,
+            ch + np.arctan(ddl),
+            roll.v[best, idx],
+        ],
+        -1,
+    )
+    x0, y0, h0 = float(ego.position[0]), float(ego.position[1]), float(ego.heading)
+    return world_to_ego(plan_world, x0, y0, h0)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -546,119 +612,97 @@ class Expert:
         self._prev_time = -np.inf
         self.debug: dict = {}
 
-    # -- 1. route and branches ----------------------------------------------------------------
-    @staticmethod
-    def _route_position(scenario, cache):
-        """(route roads, index k of the ego's road in them, ego lane index, station on it)."""
-        ego, net = scenario.ego, cache.network
-        roads = tuple(tuple(r[:2]) for r in scenario.route)
-        index = ego.lane_index
-        if index is None or tuple(index[:2]) not in roads:
-            # off the route's roads (junction overlap, pushed off): closest lane of a route road
-            best_d = np.inf
-            for f, t in roads:
-                for i, lane in enumerate(net.graph[f][t]):
-                    d = lane.distance_with_heading(ego.position, ego.heading)
-                    if d < best_d:
-                        index, best_d = (f, t, i), d
-        k = roads.index(tuple(index[:2]))
-        s0 = net.get_lane(index).local_coordinates(ego.position)[0]
-        # past the end of its lane: continue on the successor along the route
-        while k + 1 < len(roads) and s0 > net.get_lane(index).length:
-            succ = cache.lane_successors(index, roads[k + 1])
-            if not succ:
-                break
-            index = (*roads[k + 1], succ[0])
-            k += 1
-            s0 = net.get_lane(index).local_coordinates(ego.position)[0]
-        return roads, k, index, s0
+    # -- main ---------------------------------------------------------------------------------
 
-    @staticmethod
-    def _sequence(scenario, cache, roads, costs, k, index) -> dict:
-        """Route lane sequence from the start of lane ``index`` (cached): polyline, arcs, limits."""
-        key = ("seq", roads, k, index)
-        seq = cache.points.get(key)
-        if seq is not None:
-            return seq
-        net = cache.network
-        first = net.get_lane(index)
-        lanes, total, dead, kk, cur = [index], first.length, False, k, index
-        while total < first.length + BRANCH_LENGTH + 10.0:  # enough ahead of any station on lane 0
-            if kk + 1 >= len(roads):
-                break  # route ends: straight extension, no wall
-            succ = cache.lane_successors(cur, roads[kk + 1])
-            if not succ:
-                dead = True
-                break
-            cur = (*roads[kk + 1], min(succ, key=lambda j: costs[kk + 1][j]))
-            lanes.append(cur)
-            total += net.get_lane(cur).length
-            kk += 1
-        h0 = first.heading_at(0.0)
-        back = first.position(0.0, 0.0) - SEQ_BACK * np.array([np.cos(h0), np.sin(h0)])
-        pts = np.vstack([back[None], _sequence_points(cache, lanes, 0.0)])
-        if len(pts) < 3:
-            pts = np.vstack([pts[:2], pts[1:2] + np.array([np.cos(h0), np.sin(h0)])])
-        arc = _arc(pts)
-        # lane-0 stations of its samples (SineLane stations are not arc lengths)
-        n0 = len(cache.lane_points(index))
-        s_first = _lane_s_samples(first, n0)
-        arc_first = arc[1 : 1 + n0]
-        # arc where each lane of the sequence ends (speed limits apply up to there)
-        ends, acc = [], arc_first[-1]
-        for li in lanes[1:]:
-            acc = acc + net.get_lane(li).length
-            ends.append(acc)
-        limits = np.array([scenario.speed_limit_mps(i) for i in lanes], dtype=np.float64)
-        limits = np.where(np.isfinite(limits) & (limits > 0), limits, DEFAULT_LIMIT)
-        # junction nodes passed between consecutive lanes (a branch or a merge): natural stop lines
-        n_in: dict = {}
-        for tos in net.graph.values():
-            for t in tos:
-                n_in[t] = n_in.get(t, 0) + 1
-        all_ends = [arc_first[-1]] + ends
-        junctions = [
-            all_ends[i]
-            for i, li in enumerate(lanes[:-1])
-            if len(net.graph.get(li[1], {})) > 1 or n_in.get(li[1], 0) > 1
-        ]
-        seq = dict(
-            pts=pts,
-            x=pts[:, 0].copy(),
-            y=pts[:, 1].copy(),
-            end_dir=_end_dir(pts[-1], pts[-2]),
-            arc=arc,
-            s_first=s_first,
-            arc_first=arc_first,
-            ends=np.array(all_ends),
-            limits=limits,
-            dead=dead,
-            lanes={tuple(li) for li in lanes},
-            junctions=np.array(junctions),
-            lane_list=[tuple(li) for li in lanes],
+    def plan(self, scenario) -> np.ndarray:
+        """Plan [15, 4] in the ego frame (x, y, heading, speed) for the scenario's current state."""
+        ego = scenario.ego
+        cache = cache_for(scenario.road.network)
+        self._forget_other_episodes(scenario)
+        v0 = max(float(ego.speed), 0.0)
+        ego_len, ego_wid = float(ego.LENGTH), float(ego.WIDTH)
+        # 1. target lanes: the ego's lane, and its neighbours on / toward the route
+        lanes = self._target_lanes(scenario, cache, v0)
+        # 2. forecasts on every target centreline, the conflicts they make, lateral branches
+        ag = self._agents_on_centrelines(scenario, cache, lanes, v0, ego_len, ego_wid)
+        zone, yield_s = _conflict_zones(ag, lanes, ego_len, ego_wid)
+        cur_blocked = _ego_lane_blocked(ag, v0, ego_wid)
+        branches = _lateral_branches(lanes, cur_blocked, v0)
+        # 3. proposals: branch x speed fraction, + a yield stop, + an emergency stop; simulated
+        props = _proposals(lanes, branches, yield_s, ego_len)
+        along = _agents_along(ag, props, ego_wid)
+        roll = _simulate(props, along, v0, ego_len)
+        # 4. scoring: no at-fault collision and drivable (multiplicative), then weighted terms
+        eg = _ego_along(roll, props, branches, ego_len, ego_wid)
+        collide_t = self._collision_times(
+            scenario, lanes, ag, along, props, roll, eg, v0, ego_len, ego_wid
         )
-        cache.points[key] = seq
-        return seq
+        collide_t = _undrivable_times(collide_t, roll, props, zone, eg)
+        ok = ~np.isfinite(collide_t)  # multiplicative: no at-fault collision, stays drivable
+        scores = self._score(lanes, branches, props, roll, ok, v0)
+        best = self._choose(props, roll, zone, ok, scores.score, collide_t, v0, ego_len)
+        # 5. the best proposal's first 3 s at 0.2 s, in the ego frame
+        plan = _waypoints(lanes, branches, props, roll, best, ego)
+        self._remember(
+            lanes, branches, props, roll, best, ok, cur_blocked, yield_s, scores, collide_t
+        )
+        return plan
 
-    def _centreline(self, scenario, cache, roads, costs, k, index, s0):
-        """Uniform centreline [K,2] from the ego's station along the route, dead end [m], limits [K]."""
-        seq = self._sequence(scenario, cache, roads, costs, k, index)
-        s_first, arc_first = seq["s_first"], seq["arc_first"]
-        if s0 <= s_first[-1]:
-            a0 = float(np.interp(s0, s_first, arc_first)) if s0 >= 0 else arc_first[0] + s0
-        else:
-            a0 = arc_first[-1] + (s0 - s_first[-1])
-        s = a0 + _STATIONS
-        xy = _along_xy(seq["x"], seq["y"], seq["arc"], seq["end_dir"], s)
-        which = np.minimum(np.searchsorted(seq["ends"], s), len(seq["limits"]) - 1)
-        dead = float(seq["arc"][-1] - a0) if seq["dead"] else np.inf
-        self._a0 = a0
-        ahead = seq["junctions"] - a0
-        ahead = ahead[ahead > -0.5]
-        self._junction = (
-            float(ahead[0]) if ahead.size else np.inf
-        )  # station of the next junction node
-        return xy, dead, seq["limits"][which]
+    def _forget_other_episodes(self, scenario) -> None:
+        """Drop the hysteresis when the scenario changed or went back in time (a new episode)."""
+        net = scenario.road.network
+        key = (id(scenario), id(net))
+        time_s = float(getattr(scenario, "time_s", 0.0))
+        if key != self._prev_key or time_s < self._prev_time:
+            self._prev_target = self._prev_frac = None
+        self._prev_key, self._prev_time = key, time_s
+
+    # -- 1. target lanes and their centrelines ------------------------------------------------
+
+    def _target_lanes(self, scenario, cache, v0: float) -> _Lanes:
+        """Step 1: the target lanes on the ego's road, their centrelines and allowed speeds."""
+        roads, k, cur_index, _ = route_position(scenario, cache)
+        costs = cache.route_costs(roads)
+        cur_id = int(cur_index[2])
+        cur_cost = costs[k][cur_id]
+        targets = self._target_ids(scenario, cur_index, costs[k], cur_id, cur_cost, v0)
+        cent, dead, limits, d0s, e0s, junction = self._centrelines(
+            scenario, cache, roads, costs, k, targets, cur_id
+        )
+        c_head, v_allow = _allowed_speed(cent, limits)
+        return _Lanes(
+            roads=roads,
+            k=k,
+            costs=costs,
+            cur_index=cur_index,
+            cur_id=cur_id,
+            cur_cost=cur_cost,
+            targets=targets,
+            cent=cent,
+            c_head=c_head,
+            limits=limits,
+            v_allow=v_allow,
+            dead=dead,
+            d0s=d0s,
+            e0s=e0s,
+            junction=junction,
+        )
+
+    def _target_ids(self, scenario, cur_index, lane_costs, cur_id, cur_cost, v0) -> list[int]:
+        """The ego's lane id, then its neighbours that lead no farther from the route."""
+        targets = [cur_id]
+        if self.lane_changes:
+            # two lanes over only when the ego's lane is blocked (a wreck over two lanes)
+            reach = (1, 2) if self._lane_blocked(scenario, cur_index, v0) else (1,)
+            for n_over in reach:
+                for j in (cur_id - n_over, cur_id + n_over):
+                    if (
+                        0 <= j < len(lane_costs)
+                        and np.isfinite(lane_costs[j])
+                        and (lane_costs[j] <= cur_cost or not np.isfinite(cur_cost))
+                    ):
+                        targets.append(j)
+        return targets
 
     @staticmethod
     def _lane_blocked(scenario, index, v0) -> bool:
@@ -682,235 +726,10 @@ class Expert:
                 return True
         return False
 
-    # -- 2. forecasts -------------------------------------------------------------------------
-    @staticmethod
-    def _through_nodes(cache, seq, a0, v0) -> dict:
-        """Nodes the ego reaches within GIVE_WAY_TIME_S -> (lane in, lane out, ego heading change)."""
-        net = cache.network
-        lanes = seq["lane_list"]
-        out = {}
-        for a, b, end in zip(lanes[:-1], lanes[1:], seq["ends"][:-1], strict=True):
-            if not (0.0 <= end - a0 <= max(v0, 1.0) * GIVE_WAY_TIME_S):
-                continue
-            la, lb = net.get_lane(a), net.get_lane(b)
-            out[a[1]] = (
-                a,
-                b,
-                abs(float(wrap_angle(lb.heading_at(0.0) - la.heading_at(la.length)))),
-            )
-        return out
-
-    @staticmethod
-    def _merges_from_side(cache, index, through) -> bool:
-        """Lane ``index`` ends at a node of the ego's path and joins it more sharply than the ego."""
-        node = index[1]
-        if node not in through:
-            return False
-        came, nxt, dh_ego = through[node]
-        if index[:2] == came[:2]:  # the ego's own road
-            return False
-        net = cache.network
-        if not cache.lane_successors(index, nxt[:2], strict=False):
-            return False
-        lane, lb = net.get_lane(index), net.get_lane(nxt)
-        dh = abs(float(wrap_angle(lb.heading_at(0.0) - lane.heading_at(lane.length))))
-        return dh > dh_ego + SIDE_MERGE_DH
-
-    def _forecast(self, scenario, cache, times, through=None):
-        """Forecast states of the road objects near the ego.
-
-        Returns (objects, xy [A,T,2], heading [A,T], speed [A,T], length [A], width [A], lanes
-        each agent occupies within the horizon [A sets]).
-        """
-        net = cache.network
-        ego = scenario.ego
-        objs = [
-            o
-            for o in scenario.others
-            if o is not ego
-            and getattr(o, "solid", True)
-            and getattr(o, "collidable", True)
-            and abs(o.position[0] - ego.position[0]) + abs(o.position[1] - ego.position[1])
-            < FORECAST_RADIUS
-        ]
-        n_a, n_t = len(objs), len(times)
-        xy = np.empty((n_a, n_t, 2))
-        heading = np.empty((n_a, n_t))
-        speed = np.empty((n_a, n_t))
-        length = np.array([float(getattr(o, "LENGTH", 5.0)) for o in objs])
-        width = np.array([float(getattr(o, "WIDTH", 2.0)) for o in objs])
-        lane_sets: list[set] = [set() for _ in objs]  # lanes each agent occupies within the horizon
-        ego_lane = tuple(ego.lane_index)
-        ego_lane_obj = net.get_lane(ego_lane)
-        s_ego = ego_lane_obj.local_coordinates(ego.position)[0]
-        ego_priority = getattr(ego_lane_obj, "priority", 0)
-        through = through or {}
-        decay = np.exp(-times / LANE_TAU)  # lateral offset back to (or into) the lane centre
-        lat = np.zeros((n_a, n_t))
-        drifts = np.zeros(n_a, bool)  # moving agents (their heading drifts back to the lane centre)
-        straight = np.zeros(n_a, bool)  # ... on a straight lane: positioned after the loop, at once
-        station = np.empty((n_a, n_t))
-        frame = np.empty((n_a, 3, 2))  # straight lane: start, direction, lateral direction
-        for a, o in enumerate(objs):
-            v0 = max(float(o.speed), 0.0)
-            action = getattr(o, "action", None)
-            acc = float(action.get("acceleration", 0.0)) if isinstance(action, dict) else 0.0
-            if v0 < 0.05 or o.lane_index is None:
-                xy[a] = o.position
-                heading[a] = o.heading
-                speed[a] = 0.0
-                continue
-            # speed profile: a braking leader (ahead in the ego's lane) keeps braking to a stop;
-            # another braking agent stops at the end of its lane at the latest (giving way at a
-            # junction), more gently if it has room (IDM braking is often transient); an
-            # accelerating agent keeps accelerating for a while; anybody else keeps its speed
-            own = o.lane
-            own_s, own_lat = own.local_coordinates(o.position)
-            leader = (
-                tuple(o.lane_index) == ego_lane
-                and (
-                    own_s if own is ego_lane_obj else ego_lane_obj.local_coordinates(o.position)[0]
-                )
-                > s_ego
-            )
-            room = own.length - own_s - 0.5 * length[a]
-            # (only agents without priority over the ego give way: highway-env lane priorities)
-            gives_way = (
-                getattr(own, "priority", 0) <= ego_priority
-                and room > GIVE_WAY_MIN_ROOM
-                and v0**2 / (2 * room) < GIVE_WAY_FACTOR * -acc
-            )
-            # an agent about to merge from a side road into the ego's path ahead gives way to it
-            # (the ego on the through road, no lower lane priority): it stops at its lane end
-            side_merge = (
-                room > GIVE_WAY_MIN_ROOM
-                and getattr(own, "priority", 0) <= ego_priority
-                and self._merges_from_side(cache, tuple(o.lane_index), through)
-            )
-            if side_merge:
-                b = v0**2 / (2 * room)
-                tt = np.minimum(times, v0 / b)
-                s_t = v0 * tt - 0.5 * b * tt**2
-                speed[a] = np.maximum(v0 - b * times, 0.0)
-            elif acc > AGENT_ACCEL_MIN:
-                v_cap = max(v0, float(getattr(o, "target_speed", v0) or v0))
-                t_acc = np.minimum(times, min(AGENT_ACCEL_S, (v_cap - v0) / acc))
-                s_t = v0 * times + acc * t_acc * (times - 0.5 * t_acc)
-                speed[a] = v0 + acc * t_acc
-            elif acc < -AGENT_BRAKE_MIN and (leader or gives_way):
-                b = -acc if leader else min(-acc, v0**2 / (2 * max(room, 0.5)))
-                tt = np.minimum(times, v0 / b)
-                s_t = v0 * tt - 0.5 * b * tt**2
-                speed[a] = np.maximum(v0 - b * times, 0.0)
-            else:
-                s_t = v0 * times
-                speed[a] = v0
-            index = getattr(o, "target_lane_index", None) or o.lane_index
-            try:
-                lane = net.get_lane(index)
-            except (KeyError, IndexError):
-                index, lane = o.lane_index, net.get_lane(o.lane_index)
-            s0, lat0 = (own_s, own_lat) if lane is own else lane.local_coordinates(o.position)
-            lane_sets[a].update((tuple(o.lane_index), tuple(index)))
-            lat[a] = lat0 * decay
-            drifts[a] = True
-            if (
-                type(lane).__name__ == "StraightLane" and s0 + s_t[-1] <= lane.length + 5.0
-            ):  # fast path
-                straight[a] = True
-                station[a] = s0 + s_t
-                frame[a] = lane.start, lane.direction, lane.direction_lateral
-                heading[a] = lane.heading
-            else:
-                lanes, need, cur = [index], s0 + s_t[-1] + 5.0 - lane.length, index
-                roads = [tuple(r[:2]) for r in (getattr(o, "route", None) or [])]
-                while need > 0 and len(lanes) < 6:
-                    nxt = self._agent_next_road(cache, cur, roads)
-                    succ = cache.lane_successors(cur, nxt, strict=False) if nxt is not None else []
-                    if not succ:
-                        break
-                    cur = (*nxt, succ[0])
-                    lanes.append(cur)
-                    need -= net.get_lane(cur).length
-                lane_sets[a].update(tuple(li) for li in lanes)
-                path = _agent_path(cache, tuple(lanes), s0, s_t)
-                if path is None:
-                    xy[a] = o.position
-                    heading[a] = o.heading
-                    drifts[a] = False
-                    continue
-                c_xy, h = path
-                xy[a, :, 0] = c_xy[:, 0] - np.sin(h) * lat[a]
-                xy[a, :, 1] = c_xy[:, 1] + np.cos(h) * lat[a]
-                heading[a] = h
-        # straight lanes: start + station x direction + lateral offset x lateral direction
-        f = frame[straight, None]  # [M, 1, 3, 2]
-        xy[straight] = (
-            f[..., 0, :]
-            + station[straight][..., None] * f[..., 1, :]
-            + lat[straight][..., None] * f[..., 2, :]
-        )
-        # heading while drifting back to the centre, and the true heading now
-        heading[drifts] += np.arctan2(-lat[drifts] / LANE_TAU, np.maximum(speed[drifts], 1.0))
-        heading[:, 0] = [o.heading for o in objs]
-        return objs, xy, heading, speed, length, width, lane_sets
-
-    @staticmethod
-    def _agent_next_road(cache, index, route_roads):
-        """The road an agent takes after lane ``index``: its route, else the straightest one."""
-        net = cache.network
-        road = tuple(index[:2])
-        if road in route_roads:
-            k = route_roads.index(road)
-            if k + 1 < len(route_roads):
-                return route_roads[k + 1]
-        nexts = list(net.graph.get(index[1], {}).keys())
-        if not nexts:
-            return None
-        if len(nexts) == 1:
-            return (index[1], nexts[0])
-        lane = net.get_lane(index)
-        h_end = lane.heading_at(lane.length)
-        best = min(
-            nexts,
-            key=lambda n: abs(wrap_angle(net.get_lane((index[1], n, 0)).heading_at(0.0) - h_end)),
-        )
-        return (index[1], best)
-
-    # -- main ---------------------------------------------------------------------------------
-    def plan(self, scenario) -> np.ndarray:
-        """Plan [15, 4] in the ego frame (x, y, heading, speed) for the scenario's current state."""
-        ego = scenario.ego
-        net = scenario.road.network
-        cache = _cache_for(net)
-        key = (id(scenario), id(net))
-        time_s = float(getattr(scenario, "time_s", 0.0))
-        if key != self._prev_key or time_s < self._prev_time:
-            self._prev_target = self._prev_frac = None
-        self._prev_key, self._prev_time = key, time_s
-        x0, y0, h0 = float(ego.position[0]), float(ego.position[1]), float(ego.heading)
-        v0 = max(float(ego.speed), 0.0)
-        ego_len, ego_wid = float(ego.LENGTH), float(ego.WIDTH)
-        times = SIM_DT * np.arange(N_SIM + 1)
-
-        # 1. target lanes: the ego's lane, and its neighbours on / toward the route
-        roads, k, cur_index, _ = self._route_position(scenario, cache)
-        costs = cache.route_costs(roads)
-        cur_id = int(cur_index[2])
-        cur_cost = costs[k][cur_id]
-        targets = [cur_id]
-        if self.lane_changes:
-            # two lanes over only when the ego's lane is blocked (a wreck over two lanes)
-            reach = (1, 2) if self._lane_blocked(scenario, cur_index, v0) else (1,)
-            for n_over in reach:
-                for j in (cur_id - n_over, cur_id + n_over):
-                    if (
-                        0 <= j < len(costs[k])
-                        and np.isfinite(costs[k][j])
-                        and (costs[k][j] <= cur_cost or not np.isfinite(cur_cost))
-                    ):
-                        targets.append(j)
-        n_l = len(targets)
+    def _centrelines(self, scenario, cache, roads, costs, k, targets, cur_id):
+        """Each target lane's centreline, dead end, limits, and the ego's offset and heading."""
+        ego, net = scenario.ego, scenario.road.network
+        h0 = float(ego.heading)
         cent, dead, limits, d0s, e0s = [], [], [], [], []
         junction = np.inf
         for j in targets:
@@ -926,321 +745,152 @@ class Expert:
             d0s.append(lat_l)
             e0s.append(float(wrap_angle(h0 - lane.heading_at(s_l))))
         cent, limits, dead = np.stack(cent), np.stack(limits), np.array(dead)  # [L,K,2], [L,K], [L]
-        n_k = cent.shape[1]
-        s_grid = _STATIONS  # [K]
-        tang = _gradient(cent)
-        c_head = _unwrap(np.arctan2(tang[..., 1], tang[..., 0]))  # [L, K]
-        curv = _circular_mean3(_gradient(c_head) / BRANCH_DS)
-        # allowed speed from the limit and the curvature, previewed with a comfortable deceleration
-        v_cap = np.minimum(limits, np.sqrt(A_LAT_MAX / np.maximum(np.abs(curv), 1e-4)))
-        v2 = v_cap**2 + 2 * CURVE_DECEL * s_grid
-        v_allow = np.sqrt(
-            np.maximum(
-                np.minimum.accumulate(v2[:, ::-1], axis=1)[:, ::-1] - 2 * CURVE_DECEL * s_grid, 0.0
-            )
-        )
+        return cent, dead, limits, d0s, e0s, junction
 
-        # 2. forecasts, projected on every target centreline (Frenet: station, lateral offset)
-        seq0 = self._sequence(scenario, cache, roads, costs, k, cur_index)
-        through = self._through_nodes(cache, seq0, self._a0_cur, v0)
-        objs, a_xy, a_head, a_speed, a_len, a_wid, a_lanes = self._forecast(
+    def _centreline(self, scenario, cache, roads, costs, k, index, s0):
+        """Uniform centreline [K,2] from the ego's station along the route, dead end [m], limits [K]."""
+        seq = route_sequence(scenario, cache, roads, costs, k, index)
+        s_first, arc_first = seq["s_first"], seq["arc_first"]
+        if s0 <= s_first[-1]:
+            a0 = float(np.interp(s0, s_first, arc_first)) if s0 >= 0 else arc_first[0] + s0
+        else:
+            a0 = arc_first[-1] + (s0 - s_first[-1])
+        s = a0 + _STATIONS
+        xy = along_xy(seq["x"], seq["y"], seq["arc"], seq["end_dir"], s)
+        which = np.minimum(np.searchsorted(seq["ends"], s), len(seq["limits"]) - 1)
+        dead = float(seq["arc"][-1] - a0) if seq["dead"] else np.inf
+        self._a0 = a0
+        ahead = seq["junctions"] - a0
+        ahead = ahead[ahead > -0.5]
+        self._junction = (
+            float(ahead[0]) if ahead.size else np.inf
+        )  # station of the next junction node
+        return xy, dead, seq["limits"][which]
+
+    # -- 2. forecasts on the centrelines ------------------------------------------------------
+
+    def _agents_on_centrelines(self, scenario, cache, lanes: _Lanes, v0, ego_len, ego_wid):
+        """Step 2: the forecasts on every target centreline (Frenet), kept where they matter."""
+        roads, costs, k = lanes.roads, lanes.costs, lanes.k
+        times = SIM_DT * np.arange(N_SIM + 1)
+        seq0 = route_sequence(scenario, cache, roads, costs, k, lanes.cur_index)
+        through = through_nodes(cache, seq0, self._a0_cur, v0)
+        objs, a_xy, a_head, a_speed, a_len, a_wid, a_lanes = forecast(
             scenario, cache, times, through
         )
         n_a = len(objs)
-        if n_a:
-            coarse = cent[:, ::PROJ_STRIDE]  # [L, Kc, 2]
-            n_c = coarse.shape[1]
-            pxy = a_xy[:, _PROJ_T]  # [A, Tp, 2]
-            # nearest coarse sample: |p - c|^2 = |p|^2 - 2 p.c + |c|^2, one matrix product
-            flat_c = coarse.reshape(-1, 2)
-            d2 = 2.0 * pxy.reshape(-1, 2) @ flat_c.T
-            d2 = np.subtract((flat_c**2).sum(-1), d2, out=d2)  # [A*Tp, L*Kc] (+|p|^2)
-            kc = (
-                d2.reshape(n_a, len(_PROJ_T), n_l, n_c).argmin(axis=-1).transpose(2, 0, 1)
-            )  # [L, A, Tp]
-            kf = np.minimum(kc * PROJ_STRIDE, n_k - 1)
-            li_idx = np.arange(n_l)[:, None, None]
-            hb = c_head[li_idx, kf]
-            rel = pxy[None] - cent[li_idx, kf]
-            cos_b, sin_b = np.cos(hb), np.sin(hb)
-            sp = BRANCH_DS * kf + rel[..., 0] * cos_b + rel[..., 1] * sin_b
-            lp = -rel[..., 0] * sin_b + rel[..., 1] * cos_b
-            # linear interpolation in time to every simulation step
-            a_s = sp[..., _PROJ_LO] * _PROJ_W_LO + sp[..., _PROJ_HI] * _PROJ_W_HI
-            a_lat = lp[..., _PROJ_LO] * _PROJ_W_LO + lp[..., _PROJ_HI] * _PROJ_W_HI
-            kr = np.minimum(np.maximum(np.rint(a_s / BRANCH_DS).astype(np.intp), 0), n_k - 1)
-            phi = wrap_angle(a_head[None] - c_head[li_idx, kr])
-            cos_phi = np.cos(phi)
-            cphi, sphi = np.abs(cos_phi), np.abs(np.sin(phi))
-            ext_s = 0.5 * (a_len[None, :, None] * cphi + a_wid[None, :, None] * sphi)
-            ext_l = 0.5 * (a_len[None, :, None] * sphi + a_wid[None, :, None] * cphi)
-            a_vs = a_speed[None] * cos_phi  # speed along the centreline
-            # agents whose lanes join a target centreline's lanes merge into the ego's path (they
-            # will follow or lead it); the others that move across it at an angle cross it
-            ego_lanes = [
-                self._sequence(scenario, cache, roads, costs, k, (*roads[k], j))["lanes"]
-                for j in targets
-            ]
-            shares = np.array(
-                [[not el.isdisjoint(al) for al in a_lanes] for el in ego_lanes]
-            )  # [L, A]
-            angled = (cphi < CROSSING_COS) & (
-                a_speed[None] > STOPPED_SPEED
-            )  # moving at an angle to the path
-            crossing = angled & ~shares[:, :, None]
-            # agents in the ego's lane (or one leading into it) now: their following is their business
-            ego_index = tuple(scenario.ego.lane_index)
-            in_ego_lane = np.array(
-                [
-                    ego_index in al
-                    or any(
-                        ego_index[:2] == li[:2] or ego_index[0] == li[1]
-                        for li in al
-                        if li[2] == ego_index[2]
-                    )
-                    for al in a_lanes
-                ]
+        if not n_a:
+            return _Agents(objs, 0)
+        a_s, a_lat, kr, phi = frenet(lanes.cent, lanes.c_head, a_xy, a_head)
+        cos_phi = np.cos(phi)
+        cphi, sphi = np.abs(cos_phi), np.abs(np.sin(phi))
+        ext_s = 0.5 * (a_len[None, :, None] * cphi + a_wid[None, :, None] * sphi)
+        ext_l = 0.5 * (a_len[None, :, None] * sphi + a_wid[None, :, None] * cphi)
+        a_vs = a_speed[None] * cos_phi  # speed along the centreline
+        # agents whose lanes join a target centreline's lanes merge into the ego's path (they
+        # will follow or lead it); the others that move across it at an angle cross it
+        ego_lanes = [
+            route_sequence(scenario, cache, roads, costs, k, (*roads[k], j))["lanes"]
+            for j in lanes.targets
+        ]
+        shares = np.array([[not el.isdisjoint(al) for al in a_lanes] for el in ego_lanes])  # [L, A]
+        angled = (cphi < CROSSING_COS) & (
+            a_speed[None] > STOPPED_SPEED
+        )  # moving at an angle to the path
+        crossing = angled & ~shares[:, :, None]
+        in_ego_lane = agents_in_ego_lane(tuple(scenario.ego.lane_index), a_lanes)
+        relevant = _relevant(a_s, a_lat, phi, a_len, a_wid, lanes, v0, ego_len, ego_wid)
+        # keep the agents that matter to some centreline (cheaper loops below)
+        keep = np.flatnonzero(relevant.any(axis=(0, 2)))
+        if len(keep) < n_a:
+            a_s, a_lat, a_vs, ext_s, ext_l, relevant, crossing, kr, phi, angled = (
+                x[:, keep]
+                for x in (a_s, a_lat, a_vs, ext_s, ext_l, relevant, crossing, kr, phi, angled)
             )
-            s_reach = v0 * HORIZON_S + 0.5 * A_MAX * HORIZON_S**2 + RELEVANT_AHEAD
-            relevant = (np.abs(a_lat) < RELEVANT_LAT) & (a_s > -RELEVANT_BEHIND) & (a_s < s_reach)
-            # an agent overlapping the ego now (a crash in progress) cannot be avoided: ignore it
-            overlap_now = _boxes_overlap(
-                a_s[..., 0],
-                a_lat[..., 0] - np.array(d0s)[:, None],
-                np.array(e0s)[:, None],
-                phi[..., 0],
-                ego_len / 2,
-                ego_wid / 2,
-                a_len[None] / 2,
-                a_wid[None] / 2,
-            )  # [L, A]
-            relevant &= ~overlap_now[:, :, None]
-            # keep the agents that matter to some centreline (cheaper loops below)
-            keep = np.flatnonzero(relevant.any(axis=(0, 2)))
-            if len(keep) < n_a:
-                a_s, a_lat, a_vs, ext_s, ext_l, relevant, crossing, kr, phi, angled = (
-                    x[:, keep]
-                    for x in (a_s, a_lat, a_vs, ext_s, ext_l, relevant, crossing, kr, phi, angled)
-                )
-                a_speed, a_len, a_wid, in_ego_lane = (
-                    a_speed[keep],
-                    a_len[keep],
-                    a_wid[keep],
-                    in_ego_lane[keep],
-                )
-                n_a = len(keep)
-        # the ego's lane is blocked: a slow or static object ahead in it within reach
-        cur_blocked = False
-        yield_s = np.inf  # first station of the ego's lane that a crossing agent will occupy
-        # conflict zones: ego-centre stations of each target centreline where the ego would overlap
-        # an agent that crosses or merges at an angle, at any time of the horizon (no stopping there)
-        zone = np.zeros((n_l, n_k), bool)
-        if n_a:
-            on_path = (
-                angled & relevant & (np.abs(a_lat) < ext_l + ego_wid / 2 + CORRIDOR_MARGIN)
-            )  # [L, A, T]
-            il, ia_, it = np.nonzero(on_path)
-            if il.size:
-                lo = np.floor((a_s[il, ia_, it] - ext_s[il, ia_, it] - ego_len / 2) / BRANCH_DS)
-                hi = np.ceil((a_s[il, ia_, it] + ext_s[il, ia_, it] + ego_len / 2) / BRANCH_DS)
-                lo, hi = (np.minimum(np.maximum(x, 0), n_k).astype(np.intp) for x in (lo, hi))
-                marks = np.zeros((n_l, n_k + 1))
-                np.add.at(marks, (il, lo), 1.0)
-                np.add.at(marks, (il, hi), -1.0)
-                zone = np.cumsum(marks, axis=1)[:, :n_k] > 0.5
-            conflict = np.where(on_path[0] & (a_s[0] > 0), a_s[0] - ext_s[0], np.inf)
-            yield_s = float(conflict.min()) if conflict.size else np.inf
-        if n_a:
-            in_lane0 = relevant[0, :, 0] & (np.abs(a_lat[0, :, 0]) < ext_l[0, :, 0] + ego_wid / 2)
-            ahead0 = in_lane0 & (a_s[0, :, 0] > 0) & (a_s[0, :, 0] < v0 * HORIZON_S + 30.0)
-            cur_blocked = bool(np.any(ahead0 & (a_speed[:, 0] < BLOCKED_SPEED)))
-
-        # lateral branches: (target lane, blend) -> offset d(s) from the target centreline [B, K]
-        branch_lane, branch_d, branch_evasive = [], [], []
-        for li, j in enumerate(targets):
-            if j == cur_id:
-                blends = [(KEEP_BLEND_TIME, False)]
-            else:
-                blends = [(LANE_CHANGE_TIME, False)] + (
-                    [(EVASIVE_CHANGE_TIME, True)] if cur_blocked else []
-                )
-            n_over = abs(j - cur_id)
-            for tb, evasive in blends:
-                length = max(BLEND_MIN, v0 * tb) * (1.0 if n_over <= 1 else DOUBLE_CHANGE_STRETCH)
-                u = np.minimum(s_grid / length, 1.0)
-                u2, u3 = u**2, u**3
-                h00 = 2 * u3 - 3 * u2 + 1
-                h10 = u3 - 2 * u2 + u
-                branch_lane.append(li)
-                branch_d.append(d0s[li] * h00 + length * np.tan(min(max(e0s[li], -0.5), 0.5)) * h10)
-                branch_evasive.append(evasive)
-        branch_lane = np.array(branch_lane)
-        branch_d = np.stack(branch_d)  # [B, K]
-        branch_dd = _gradient(branch_d, BRANCH_DS)
-        n_b = len(branch_lane)
-
-        # 3. proposals: branch x speed fraction, + an emergency stop on the ego's lane branch
-        fr = np.array(SPEED_FRACTIONS)
-        # a yield proposal (stop before the first crossing conflict) when there is one
-        n_yield = int(np.isfinite(yield_s))
-        p_branch = np.concatenate([np.repeat(np.arange(n_b), len(fr)), [0] * n_yield, [0]]).astype(
-            np.intp
-        )
-        p_frac = np.concatenate([np.tile(fr, n_b), [1.0] * n_yield, [0.0]])
-        p_emerg = np.zeros(len(p_branch), bool)
-        p_emerg[-1] = True
-        p_yield = np.zeros(len(p_branch), bool)
-        p_yield[len(p_branch) - 1 - n_yield : len(p_branch) - 1] = True
-        n_p = len(p_branch)
-        rows = np.arange(n_p)
-        p_lane = branch_lane[p_branch]
-        pd = branch_d[p_branch]  # [P, K]
-        tgt_route_gain = cur_cost - costs[k][np.array(targets)[p_lane]]  # > 0: toward the route
-        v_des_tab = np.minimum(p_frac[:, None] * limits[p_lane], v_allow[p_lane])  # [P, K]
-        wall = dead[p_lane] - ego_len / 2  # [P] ego centre station where it hits the dead end
-        # the yield stop: before the first crossing conflict, and before the junction node ahead
-        # when the conflict lies beyond it (stop where the ego blocks nobody and everybody sees it)
-        y_wall = yield_s - ego_len / 2 - YIELD_MARGIN
-        if yield_s >= junction:
-            y_wall = min(y_wall, junction - ego_len / 2 - JUNCTION_MARGIN)
-        wall = np.where(p_yield, np.minimum(wall, y_wall), wall)
-        row_k = rows * n_k  # row offsets into the flattened [P, K] tables
-        if n_a:
-            P_s = a_s[p_lane]  # [P, A, T]
-            P_lat = a_lat[p_lane]
-            P_vs = a_vs[p_lane]
-            P_exts, P_extl = ext_s[p_lane], ext_l[p_lane]
-            P_rel, P_cross = relevant[p_lane], crossing[p_lane]
-            # corridor half width; -1 where irrelevant, so the test fails
-            P_half = np.where(P_rel, P_extl + ego_wid / 2 + CORRIDOR_MARGIN, -1.0)
-            # ... and only agents the ego still overlaps laterally when it reaches their station
-            d_there = pd.take(kr[p_lane] + row_k[:, None, None])
-            P_half = np.where(np.abs(P_lat - d_there) < P_half, P_half, -1.0)
-        a_hi = np.where(p_emerg, -B_EMERGENCY, A_MAX)  # the emergency stop brakes at B_EMERGENCY
-        agents = (P_s, P_s - P_exts - ego_len / 2, P_lat, P_half, P_vs) if n_a else None
-        s_e, v_e, a_e, gap_t, dv_t = _idm_rollout(
-            v0, wall, a_hi, pd, 1.0 / np.maximum(v_des_tab, 0.1), agents
+            a_speed, a_len, a_wid, in_ego_lane = (
+                a_speed[keep],
+                a_len[keep],
+                a_wid[keep],
+                in_ego_lane[keep],
+            )
+            n_a = len(keep)
+        return _Agents(
+            objs=objs,
+            n=n_a,
+            keep=keep,
+            s=a_s,
+            lat=a_lat,
+            vs=a_vs,
+            ext_s=ext_s,
+            ext_l=ext_l,
+            phi=phi,
+            kr=kr,
+            relevant=relevant,
+            angled=angled,
+            crossing=crossing,
+            speed=a_speed,
+            length=a_len,
+            width=a_wid,
+            in_ego_lane=in_ego_lane,
         )
 
-        # 4. scoring
-        ke = np.minimum(np.rint(s_e / BRANCH_DS).astype(np.intp), n_k - 1)  # [P, T]
-        d_e = pd.take(ke + row_k[:, None])
-        psi = np.arctan(branch_dd.take(ke + (p_branch * n_k)[:, None]))
-        cos_psi, sin_psi = np.abs(np.cos(psi)), np.abs(np.sin(psi))
-        e_ext_s = 0.5 * (ego_len * cos_psi + ego_wid * sin_psi)
-        e_ext_l = 0.5 * (ego_len * sin_psi + ego_wid * cos_psi)
+    # -- 4. scoring and the choice ------------------------------------------------------------
+
+    def _collision_times(self, scenario, lanes, ag, along, props, roll, eg, v0, ego_len, ego_wid):
+        """Step 4: the first time [P] each proposal collides at fault with an agent (inf: never)."""
+        n_p, n_a = len(props.branch), ag.n
         collide_t = np.full(n_p, np.inf)
-        if n_a:
-            ds_ = P_s - s_e[:, None, :]
-            dl_ = P_lat - d_e[:, None, :]
-            abs_dl = np.abs(dl_)
-            reach_l = P_extl + e_ext_l[:, None, :]  # lateral distance of the footprints touching
-            # footprints overlap: bounding boxes in the Frenet frame, then exact oriented boxes
-            cand = (np.abs(ds_) < P_exts + e_ext_s[:, None, :] + MARGIN_LON) & (
-                abs_dl < reach_l + MARGIN_LAT
-            )
-            cand &= P_rel
-            fault = np.zeros_like(cand)  # [P, A, T]
-            ip, ia, it = np.nonzero(cand)
-            if ip.size:
-                hit = np.zeros_like(cand)
-                hit[ip, ia, it] = _boxes_overlap(
-                    ds_[ip, ia, it],
-                    dl_[ip, ia, it],
-                    psi[ip, it],
-                    phi[p_lane[ip], ia, it],
-                    ego_len / 2 + MARGIN_LON,
-                    ego_wid / 2 + MARGIN_LAT,
-                    a_len[ia] / 2,
-                    a_wid[ia] / 2,
-                )
-                # at fault unless hit from behind by an agent moving along the ego's path (crossing
-                # traffic always counts; cutting in front of traffic is judged below), judged at
-                # first contact (a forecast agent drives on through the ego afterwards)
-                first_hit = np.argmax(hit, axis=2).ravel() + (N_SIM + 1) * np.arange(
-                    n_p * n_a
-                )  # flat
-                rear_first = (ds_.take(first_hit) < -0.5 * ego_len) & ~P_cross.take(first_hit)
-                fault = hit & ~rear_first.reshape(n_p, n_a, 1)
-            any_t = fault.any(axis=1)  # [P, T]
-            # crossing traffic also needs a time gap: the ego's footprint at t must be clear of
-            # where a crossing agent is CROSS_AFTER_STEPS later and CROSS_BEFORE_STEPS earlier
-            cross = P_cross & P_rel
-            if cross.any():
-                t_idx = np.arange(N_SIM + 1)
-                moving = (v_e > STOPPED_SPEED)[:, None, :]
-                for shift in (CROSS_AFTER_STEPS, -CROSS_BEFORE_STEPS):
-                    ts = np.clip(t_idx + shift, 0, N_SIM)
-                    near = (
-                        np.abs(P_s[:, :, ts] - s_e[:, None, :])
-                        < P_exts[:, :, ts] + e_ext_s[:, None, :]
-                    ) & (
-                        np.abs(P_lat[:, :, ts] - d_e[:, None, :])
-                        < P_extl[:, :, ts] + e_ext_l[:, None, :]
-                    )
-                    buffered = near & cross[:, :, ts] & moving
-                    any_t |= buffered.any(axis=1)
-                    if self.keep_debug:
-                        fault = fault | buffered
-            # a new follower (an agent not in the ego's lane now that the ego moves in front of:
-            # lane change, merge) must not need to brake harder than B_FOLLOWER to stay behind
-            beside = abs_dl < reach_l
-            behind = beside & (ds_ < 0) & P_rel & ~P_cross & ~in_ego_lane[None, :, None]
-            if behind.any():
-                gap_f = np.maximum(-ds_ - P_exts - e_ext_s[:, None, :], 0.1)
-                closing = np.maximum(P_vs - v_e[:, None, :], 0.0)
-                # a mandatory lane change toward the route before the ego's lane ends may ask more
-                urgent = np.isfinite(dead[0]) and dead[0] < max(
-                    URGENT_DEAD_END_M, URGENT_DEAD_END_S * v0
-                )
-                b_follow = np.where(urgent & (tgt_route_gain > 0), B_FOLLOWER_URGENT, B_FOLLOWER)[
-                    :, None, None
-                ]
-                cut = behind & ((closing**2 > 2.0 * b_follow * gap_f) | (gap_f < FOLLOWER_GAP))
-                any_t |= cut.any(axis=1)
-                if self.keep_debug:
-                    fault = fault | cut
+        if not n_a:
+            return collide_t
+        ds_ = along.s - roll.s[:, None, :]
+        dl_ = along.lat - eg.d[:, None, :]
+        abs_dl = np.abs(dl_)
+        reach_l = along.ext_l + eg.ext_l[:, None, :]  # lateral distance of the footprints touching
+        gaps = _Gaps(ds_, dl_, abs_dl, reach_l)
+        fault = _contacts(ag, along, props, eg, gaps, ego_len, ego_wid)
+        any_t = fault.any(axis=1)  # [P, T]
+        for buffered in _crossing_buffers(along, roll, eg):
+            any_t |= buffered.any(axis=1)
             if self.keep_debug:
-                self._fault_agents = [
-                    sorted(
-                        {
-                            scenario.agent_id(objs[keep[a]])
-                            for a in np.flatnonzero(fault[p].any(axis=1))
-                        }
-                    )
-                    for p in range(n_p)
-                ]
-            first = np.argmax(any_t, axis=1)
-            collide_t = np.where(any_t.any(axis=1), first * SIM_DT, np.inf)
-        wall_hit = s_e[:, -1] > wall
-        collide_t = np.where(wall_hit & ~np.isfinite(collide_t), HORIZON_S, collide_t)
-        # standing (or ending the horizon slow) inside a conflict zone blocks crossing traffic
-        in_zone = zone[p_lane[:, None], ke]  # [P, T]
-        slow = v_e < ZONE_MIN_SPEED
-        stuck = in_zone & slow
-        stuck[:, 0] = False  # where it is now is not a choice any more
-        stuck_t = np.where(stuck.any(axis=1), np.argmax(stuck, axis=1) * SIM_DT, np.inf)
-        collide_t = np.where(
-            ~np.isfinite(collide_t), np.where(np.isfinite(stuck_t), HORIZON_S, np.inf), collide_t
-        )
-        ok = ~np.isfinite(collide_t)  # multiplicative: no at-fault collision, stays drivable
+                fault = fault | buffered
+        cut = _cut_ins(ag, along, lanes, props, roll, eg, gaps, v0)
+        if cut is not None:
+            any_t |= cut.any(axis=1)
+            if self.keep_debug:
+                fault = fault | cut
+        if self.keep_debug:
+            self._fault_agents = [
+                sorted(
+                    {
+                        scenario.agent_id(ag.objs[ag.keep[a]])
+                        for a in np.flatnonzero(fault[p].any(axis=1))
+                    }
+                )
+                for p in range(n_p)
+            ]
+        first = np.argmax(any_t, axis=1)
+        return np.where(any_t.any(axis=1), first * SIM_DT, np.inf)
 
-        progress = s_e[:, -1]
+    def _score(self, lanes: _Lanes, branches, props: _Proposals, roll: _Rollout, ok, v0) -> _Scores:
+        """Step 4: progress, time-to-collision, comfort, route lane, lane changes and hysteresis."""
+        n_p = len(props.branch)
+        p_branch, p_frac, p_lane = props.branch, props.frac, props.lane
+        costs, k, cur_cost, dead = lanes.costs, lanes.k, lanes.cur_cost, lanes.dead
+        progress = roll.s[:, -1]
         best_prog = progress[ok].max() if ok.any() else progress.max()
         prog_score = progress / best_prog if best_prog > 5.0 else np.ones(n_p)
         n_ttc = int(round(TTC_HORIZON_S / SIM_DT))
-        dv_w = dv_t[:, :n_ttc]
+        dv_w = roll.dv[:, :n_ttc]
         ttc = np.where(
-            dv_w > 0.1, np.maximum(gap_t[:, :n_ttc], 0.0) / np.maximum(dv_w, 0.1), np.inf
+            dv_w > 0.1, np.maximum(roll.gap[:, :n_ttc], 0.0) / np.maximum(dv_w, 0.1), np.inf
         )
         ttc_score = np.clip(ttc.min(axis=1) / TTC_GOOD, 0.0, 1.0)
-        n_plan = PLAN_STEPS * PLAN_STRIDE
-        comfort = (np.abs(a_e[:, :n_plan]).max(axis=1) <= COMFORT_ACCEL).astype(float)
-        target_ids = np.array(targets)[p_lane]
+        comfort = (np.abs(roll.a[:, :_N_PLAN]).max(axis=1) <= COMFORT_ACCEL).astype(float)
+        target_ids = np.array(lanes.targets)[p_lane]
         tgt_cost = costs[k][target_ids]
         cc = cur_cost if np.isfinite(cur_cost) else tgt_cost.max()
         route_score = np.clip(0.5 - 0.5 * (tgt_cost - cc), 0.0, 1.0)  # 1 toward, .5 same, 0 away
-        lane_change = np.abs(target_ids - cur_id)
+        lane_change = np.abs(target_ids - lanes.cur_id)
         # the route lane matters more the closer the ego's lane ends (a mandatory lane change)
         w_route = W_ROUTE
         if cur_cost > 0 and np.isfinite(dead[0]):
@@ -1249,22 +899,30 @@ class Expert:
                 1.0 + ROUTE_URGENCY_GAIN * float(np.clip(1.0 - dead[0] / d_urgent, 0.0, 1.0))
             )
         bonus = np.zeros(n_p)
-        if self._prev_target is not None and self._prev_target[:2] == roads[k]:
+        if self._prev_target is not None and self._prev_target[:2] == lanes.roads[k]:
             bonus = np.where(target_ids == self._prev_target[2], HYSTERESIS_BONUS, 0.0)
         if self._prev_frac is not None:  # keep the speed class too (no go / stop dithering)
             same = np.abs(p_frac - self._prev_frac) <= 1e-8 + 1e-5 * abs(
                 self._prev_frac
             )  # = np.isclose
-            bonus = bonus + np.where(same & ~p_emerg, SPEED_HYSTERESIS_BONUS, 0.0)
+            bonus = bonus + np.where(same & ~props.emerg, SPEED_HYSTERESIS_BONUS, 0.0)
         score = (
             W_PROGRESS * prog_score
             + W_TTC * ttc_score
             + W_COMFORT * comfort
             + w_route * route_score
             - LANE_CHANGE_COST * lane_change
-            - EVASIVE_COST * np.array(branch_evasive)[p_branch]
+            - EVASIVE_COST * np.array(branches.evasive)[p_branch]
             + bonus
         ) / W_TOTAL
+        return _Scores(score, prog_score, ttc_score, comfort, route_score)
+
+    def _choose(
+        self, props: _Proposals, roll: _Rollout, zone, ok, score, collide_t, v0, ego_len
+    ) -> int:
+        """The best safe proposal; else the way through a committed zone, or the latest crash."""
+        n_k = zone.shape[1]
+        progress = roll.s[:, -1]
         # committed: going through a conflict zone now (it starts within reach of the ego's nose);
         # stopping there would block the crossing traffic, so going on is the only way out
         reach = int(min(n_k - 1, (ego_len + v0 * COMMIT_S) / BRANCH_DS))
@@ -1272,60 +930,46 @@ class Expert:
             self._prev_frac is not None and v0 > COMMIT_SPEED and bool(zone[0, : reach + 1].any())
         )
         if ok.any():
-            best = int(np.argmax(np.where(ok, score, -np.inf)))
-        elif committed:  # every proposal collides: the fastest way through
-            best = int(np.argmax(np.where(p_emerg | p_yield, -np.inf, progress)))
-        else:  # every proposal collides: postpone the collision as long as possible, then slow down
-            best = int(np.lexsort((-progress, -collide_t))[0])
+            return int(np.argmax(np.where(ok, score, -np.inf)))
+        if committed:  # every proposal collides: the fastest way through
+            return int(np.argmax(np.where(props.emerg | props.yield_, -np.inf, progress)))
+        # every proposal collides: postpone the collision as long as possible, then slow down
+        return int(np.lexsort((-progress, -collide_t))[0])
 
-        # 5. the best proposal's first 3 s at 0.2 s, in the ego frame
-        idx = np.arange(PLAN_STRIDE, n_plan + 1, PLAN_STRIDE)
-        b, li = p_branch[best], branch_lane[p_branch[best]]
-        kf_plan = s_e[best, idx] / BRANCH_DS
-        k0 = np.minimum(np.maximum(np.floor(kf_plan).astype(np.intp), 0), n_k - 2)
-        w = np.clip(kf_plan - k0, 0.0, 1.0)
-        c_xy = cent[li, k0] * (1 - w)[:, None] + cent[li, k0 + 1] * w[:, None]
-        ch = c_head[li, k0] * (1 - w) + c_head[li, k0 + 1] * w
-        dl = branch_d[b, k0] * (1 - w) + branch_d[b, k0 + 1] * w
-        ddl = branch_dd[b, k0] * (1 - w) + branch_dd[b, k0 + 1] * w
-        plan_world = np.stack(
-            [
-                c_xy[:, 0] - np.sin(ch) * dl,
-                c_xy[:, 1] + np.cos(ch) * dl,
-                ch + np.arctan(ddl),
-                v_e[best, idx],
-            ],
-            -1,
-        )
-        plan = world_to_ego(plan_world, x0, y0, h0)
+    # -- 5. the decision ----------------------------------------------------------------------
 
-        target_id = targets[li]
+    def _remember(
+        self, lanes, branches, props, roll, best, ok, cur_blocked, yield_s, scores, collide_t
+    ) -> None:
+        """Step 5: the decision (``last_decision``), the next replan's hysteresis, the debug."""
+        li = branches.lane[props.branch[best]]
+        p_lane, p_emerg = props.lane, props.emerg
+        target_id = lanes.targets[li]
         keep_ok = ok[(p_lane == 0) & ~p_emerg]
-        avoid = target_id != cur_id and (cur_blocked or not keep_ok.any())
+        avoid = target_id != lanes.cur_id and (cur_blocked or not keep_ok.any())
         self.last_decision = ExpertDecision(
-            lane_offset=int(np.sign(target_id - cur_id)),
-            target_speed=float(p_frac[best] * limits[li, 0]),
+            lane_offset=int(np.sign(target_id - lanes.cur_id)),
+            target_speed=float(props.frac[best] * lanes.limits[li, 0]),
             emergency=bool(p_emerg[best]),
-            critical=bool(a_e[best, :n_plan].min() < -CRITICAL_DECEL or avoid),
+            critical=bool(roll.a[best, :_N_PLAN].min() < -CRITICAL_DECEL or avoid),
         )
-        self._prev_target = (*roads[k], target_id)
-        self._prev_frac = None if p_emerg[best] or p_yield[best] else float(p_frac[best])
+        self._prev_target = (*lanes.roads[lanes.k], target_id)
+        self._prev_frac = None if p_emerg[best] or props.yield_[best] else float(props.frac[best])
         self.debug = dict(
-            targets=targets,
-            p_branch=p_branch,
-            p_frac=p_frac,
+            targets=lanes.targets,
+            p_branch=props.branch,
+            p_frac=props.frac,
             p_lane=p_lane,
-            score=score,
+            score=scores.score,
             collide_t=collide_t,
-            prog=prog_score,
-            ttc=ttc_score,
-            comfort=comfort,
-            route=route_score,
+            prog=scores.prog,
+            ttc=scores.ttc,
+            comfort=scores.comfort,
+            route=scores.route,
             best=best,
-            a_min=a_e[:, :n_plan].min(axis=1),
-            s_end=s_e[:, -1],
-            v_end=v_e[:, -1],
+            a_min=roll.a[:, :_N_PLAN].min(axis=1),
+            s_end=roll.s[:, -1],
+            v_end=roll.v[:, -1],
             blocked=cur_blocked,
             yield_s=yield_s,
         )
-        return plan

@@ -52,14 +52,11 @@ import numpy as np
 import torch
 from tensordict import TensorDict
 
+from caps_rl.sim.contract import AGENT_FEATURES, HINDSIGHT_KEY, N_AGENTS, PAD_ID, PAST_STEPS
 from caps_rl.sim.scene import (
-    AGENT_FEATURES,
     AGENT_RANGE_M,
-    HINDSIGHT_KEY,
-    N_AGENTS,
-    PAD_ID,
-    PAST_STEPS,
     SceneRecorder,
+    _lane_attrs,
     agents_view,
     lane_segments,
     wrap_to_pi,
@@ -492,7 +489,6 @@ class PerceptionRecorder(SceneRecorder):
         network = scenario.road.network
         if self._lanes is not None and self._lanes[0] is network:
             return self._lanes[1]
-        from caps_rl.sim.scene import _lane_attrs
 
         segs = lane_segments(network)
         _, limits = _lane_attrs(self, scenario, segs)

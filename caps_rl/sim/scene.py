@@ -1,7 +1,8 @@
 """Scene tensors: the one place that turns highway-env objects into the scene TensorDict.
 
-Contract: /work/notes/CONTRACT.md and DESIGN section 3. One sample is one TensorDict with empty
-batch dims, fixed shapes, padded elements zeroed and masked; one sample per replan (0.2 s).
+Contract: docs/design.md, "The sample contract" (shapes in caps_rl.sim.contract). One sample is
+one TensorDict with empty batch dims, fixed shapes, padded elements zeroed and masked; one sample
+per replan (0.2 s).
 
 Frame convention. Every position, heading and vector is expressed in the **ego frame at the
 sample's time**: ego at the origin, heading +x, and **+y to the driver's right**. This is simply
@@ -31,22 +32,24 @@ from highway_env.road.lane import CircularLane, LineType, SineLane, StraightLane
 from highway_env.vehicle.kinematics import Vehicle
 from tensordict import TensorDict
 
-# --- time base ---------------------------------------------------------------------------------
-DT = 0.1  # [s] control / simulation step
-REPLAN_DT = 0.2  # [s] one sample per replan
-CONTROL_STEPS_PER_REPLAN = 2
-
-# --- shapes of the contract ----------------------------------------------------------------------
-PAST_STEPS = 11  # 2 s of past at 0.2 s, oldest first, last = now
-FUTURE_STEPS = 15  # 3 s of future / plan at 0.2 s (t = 0.2 .. 3.0 s)
-N_AGENTS = 16
-N_POLYLINES = 48
-N_POINTS = 20
-ROUTE_POINTS = 20
-EGO_FEATURES = 7  # x, y, cos h, sin h, speed, accel, yaw rate
-AGENT_FEATURES = 9  # x, y, cos h, sin h, speed, length, width, is_vehicle, is_static
-MAP_FEATURES = 7  # x, y, dx, dy, on_route, speed_limit, boundary type
-PLAN_FEATURES = 4  # x, y, heading, speed
+from caps_rl.sim.contract import (
+    AGENT_FEATURES,
+    FUTURE_STEPS,
+    HINDSIGHT_KEY,
+    MAP_FEATURES,
+    META_SHAPES,
+    N_AGENTS,
+    N_POINTS,
+    N_POLYLINES,
+    PAD_ID,
+    PAST_STEPS,
+    PLAN_FEATURES,
+    REPLAN_DT,
+    ROUTE_POINTS,
+    SCENE_SHAPES,
+    UNLABELLED,
+)
+from caps_rl.sim.scenarios import FAMILIES, RARE_FAMILIES
 
 # --- scene extent ----------------------------------------------------------------------------------
 AGENT_RANGE_M = 100.0  # [m] agents farther than this from the ego are not selected
@@ -63,37 +66,6 @@ _LINE_TO_BOUNDARY = {
     LineType.CONTINUOUS_LINE: BOUNDARY_CONTINUOUS,
 }
 
-PAD_ID = -1  # agents_id of a padded agent slot
-# sub-TensorDict a perception model adds to each scene during collection (the truth its hindsight
-# futures are taken from, `caps_rl.sim.perception`); never a model input, dropped before the buffer
-HINDSIGHT_KEY = "hindsight"
-UNLABELLED = -1  # cluster_id of a sample not yet clustered
-
-SCENE_SHAPES: dict[str, tuple[tuple[int, ...], torch.dtype]] = {
-    "ego_past": ((PAST_STEPS, EGO_FEATURES), torch.float32),
-    "ego_future": ((FUTURE_STEPS, PLAN_FEATURES), torch.float32),
-    "ego_future_mask": ((FUTURE_STEPS,), torch.bool),
-    "expert_plan": ((FUTURE_STEPS, PLAN_FEATURES), torch.float32),
-    "agents_past": ((N_AGENTS, PAST_STEPS, AGENT_FEATURES), torch.float32),
-    "agents_past_mask": ((N_AGENTS, PAST_STEPS), torch.bool),
-    "agents_mask": ((N_AGENTS,), torch.bool),
-    "agents_id": ((N_AGENTS,), torch.int64),
-    "agents_future": ((N_AGENTS, FUTURE_STEPS, AGENT_FEATURES), torch.float32),
-    "agents_future_mask": ((N_AGENTS, FUTURE_STEPS), torch.bool),
-    "map": ((N_POLYLINES, N_POINTS, MAP_FEATURES), torch.float32),
-    "map_mask": ((N_POLYLINES, N_POINTS), torch.bool),
-    "route": ((ROUTE_POINTS, 2), torch.float32),
-    "route_mask": ((ROUTE_POINTS,), torch.bool),
-    "cluster_id": ((), torch.int16),
-}
-META_SHAPES: dict[str, tuple[tuple[int, ...], torch.dtype]] = {
-    "family": ((), torch.int64),
-    "seed": ((), torch.int64),
-    "episode": ((), torch.int64),
-    "step": ((), torch.int64),
-    "critical": ((), torch.bool),
-}
-SCENE_KEYS = tuple(SCENE_SHAPES) + ("meta",)
 
 # recorder feature columns (world frame, physical units)
 _X, _Y, _H, _V, _LEN, _WID, _STATIC = range(7)
@@ -791,3 +763,8 @@ def _hindsight(episode: TensorDict):
         [rel_a[..., :2], torch.cos(rel_a[..., 2:3]), torch.sin(rel_a[..., 2:3]), fut[..., 3:]], -1
     )
     return ego_future, fut_ok, (feat * ok[..., None]).to(torch.float32), ok
+
+
+def rare_family_ids() -> torch.Tensor:
+    """Family ids (FAMILIES.index) of the rare families."""
+    return torch.tensor([FAMILIES.index(f) for f in RARE_FAMILIES])

@@ -16,17 +16,12 @@ import torch
 from tensordict import TensorDictBase
 
 from caps_rl.models.planner import PLANNER_IN_KEYS, STAGE1_EXTRA_KEYS
+from caps_rl.sim.scenarios import FAMILIES
+from caps_rl.sim.scene import rare_family_ids
 
 WEIGHT_KEY = "priority_weight"
 PLANNER_KEYS = (*PLANNER_IN_KEYS, "expert_plan")
 STAGE1_KEYS = (*PLANNER_IN_KEYS, *STAGE1_EXTRA_KEYS)
-
-
-def rare_family_ids() -> torch.Tensor:
-    """Family ids (FAMILIES.index) of the rare families."""
-    from caps_rl.sim.scenarios import FAMILIES, RARE_FAMILIES
-
-    return torch.tensor([FAMILIES.index(f) for f in RARE_FAMILIES])
 
 
 def model_batch(
@@ -48,8 +43,6 @@ class DrawStats:
     """Running counts of what stage II drew: rare families, critical frames, clusters, families."""
 
     def __init__(self, num_families: int | None = None) -> None:
-        from caps_rl.sim.scenarios import FAMILIES
-
         self.families = FAMILIES
         self.rare = rare_family_ids()
         self.n = 0

@@ -21,12 +21,17 @@ import os
 import re
 import shutil
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
+import torch
+from hydra.core.config_store import ConfigStore
 from omegaconf import MISSING, OmegaConf
 
+from caps_rl.checkpoint import save_checkpoint
+from caps_rl.clustering import make_sampler
+from caps_rl.clustering.registry import NAMES
 from caps_rl.config import (
     ConfigError,
     ModelConfig,
@@ -35,14 +40,24 @@ from caps_rl.config import (
     sampler_needs_stage1,
     stage1_config,
 )
+from caps_rl.data.buffer import is_buffer_dir, read_manifest, scratch_for, stored_column
+from caps_rl.data.collect import BACKENDS, CollectorConfig
+from caps_rl.data.dataset import build_dataset, dataset_info, is_dataset_dir, load_dataset
+from caps_rl.eval.report import select_specs
+from caps_rl.models.files import planner_entries
+from caps_rl.models.planner import QUANTIZERS, Planner, PlannerConfig, Stage1Model
 from caps_rl.sim.perception import PERCEPTIONS, NoiseParams, noise_params, perception_kwargs
+from caps_rl.sim.scenarios import FAMILIES, SUITES
+from caps_rl.train.common import make_optimizer
+from caps_rl.train.stage1 import Stage1RunConfig, run_stage1
+from caps_rl.train.stage2 import Stage2RunConfig, run_stage2
 
 COLLECT_SCHEMA = "collect_schema"
 TRAIN_OFFLINE_SCHEMA = "train_offline_schema"
 COLLECTION_KIND = "caps-rl-collection"
 ENV_RAISED = "env raised"  # EpisodeResult.error of an episode whose simulator raised
 CHECKPOINT_NAME = "checkpoint.pt"
-MAX_EPISODE_S = 20.0  # [s] longest time limit of a scenario (DESIGN section 4)
+MAX_EPISODE_S = 20.0  # [s] longest time limit of a scenario (docs/design.md, "Scenarios")
 SAMPLES_PER_EPISODE_MAX = int(math.ceil(MAX_EPISODE_S / 0.2)) + 1  # capacity bound per episode
 
 
@@ -114,8 +129,6 @@ class TrainOfflineConfig:
 
 def register() -> None:
     """Put both schemas in Hydra's ConfigStore (idempotent)."""
-    from hydra.core.config_store import ConfigStore
-
     cs = ConfigStore.instance()
     cs.store(name=COLLECT_SCHEMA, node=CollectRunConfig)
     cs.store(name=TRAIN_OFFLINE_SCHEMA, node=TrainOfflineConfig)
@@ -162,15 +175,10 @@ def _clean_stale(path: Path) -> None:
 
 
 def select_collect_specs(cfg: CollectRunConfig) -> list:
-    from caps_rl.eval.report import select_specs
-
     return select_specs(cfg.suite, cfg.families, cfg.limit, seed=cfg.seed, episodes=cfg.episodes)
 
 
 def validate_collect(cfg: CollectRunConfig) -> None:
-    from caps_rl.data.collect import BACKENDS
-    from caps_rl.sim.scenarios import FAMILIES, SUITES
-
     if cfg.suite not in SUITES:
         raise ConfigError("suite", f"unknown suite {cfg.suite!r}; valid: {', '.join(SUITES)}")
     if cfg.episodes < 1:
@@ -225,9 +233,6 @@ def _collection_key(cfg: CollectRunConfig, specs: list) -> dict:
 def collect_dataset(cfg: Any) -> dict:
     """Run `scripts/collect.py`: build (or continue) the sharded dataset `output`
     (caps_rl.data.dataset); returns the collection summary (also printed by the script)."""
-    from caps_rl.data.collect import CollectConfig
-    from caps_rl.data.dataset import build_dataset
-
     cfg = cfg if isinstance(cfg, CollectRunConfig) else CollectRunConfig(**_plain(cfg))
     if not isinstance(cfg.noise, NoiseParams):
         try:
@@ -241,7 +246,7 @@ def collect_dataset(cfg: Any) -> dict:
         raise ConfigError("families", "the suite / families / limit selection holds no scenario")
     out = _check_output_path("output", cfg.output)
     _clean_stale(out)
-    ccfg = CollectConfig(
+    ccfg = CollectorConfig(
         workers=cfg.workers,
         backend=cfg.backend,
         ray_address=cfg.ray_address,
@@ -276,10 +281,6 @@ def collect_dataset(cfg: Any) -> dict:
 
 
 def validate_train_offline(cfg: TrainOfflineConfig) -> None:
-    from caps_rl.clustering.registry import NAMES
-    from caps_rl.data.buffer import is_buffer_dir
-    from caps_rl.data.dataset import dataset_info, is_dataset_dir
-
     if not cfg.data or not (is_dataset_dir(cfg.data) or is_buffer_dir(cfg.data)):
         raise ConfigError(
             "data", f"{cfg.data!r} is not a dataset directory written by scripts/collect.py"
@@ -310,7 +311,6 @@ def validate_train_offline(cfg: TrainOfflineConfig) -> None:
                 raise ConfigError(f"{stage}.{name}", f"must be >= 0, got {getattr(sc, name)}")
     if cfg.sampler.num_clusters < 1:
         raise ConfigError("sampler.num_clusters", f"must be >= 1, got {cfg.sampler.num_clusters}")
-    from caps_rl.models.planner import QUANTIZERS
 
     if cfg.model.quantizer not in QUANTIZERS:
         raise ConfigError(
@@ -338,10 +338,6 @@ def validate_train_offline(cfg: TrainOfflineConfig) -> None:
 
 def _model_configs(cfg: TrainOfflineConfig, variant: str | None):
     """(Stage1Config or None, PlannerConfig) from the shared model sizes."""
-    from dataclasses import replace
-
-    from caps_rl.models.planner import PlannerConfig
-
     m = cfg.model
     planner_cfg = PlannerConfig(encoder=replace(m.encoder, use_future=False), decoder=m.decoder)
     stage1_cfg = None
@@ -363,16 +359,6 @@ def _to_object(cfg: Any) -> TrainOfflineConfig:
 
 def train_offline(cfg: Any) -> dict:
     """Run `scripts/train_offline.py`; returns the run summary (stats of both stages, paths)."""
-    import torch
-
-    from caps_rl.clustering import make_sampler
-    from caps_rl.data.buffer import scratch_for, stored_column
-    from caps_rl.data.dataset import load_dataset
-    from caps_rl.models.planner import Planner, Stage1Model
-    from caps_rl.train.common import make_optimizer
-    from caps_rl.train.stage1 import Stage1RunConfig, run_stage1
-    from caps_rl.train.stage2 import Stage2RunConfig, planner_entries, run_stage2, save_checkpoint
-
     raw = cfg
     cfg = _to_object(cfg)
     validate_train_offline(cfg)
@@ -385,9 +371,6 @@ def train_offline(cfg: Any) -> dict:
     t_start = time.perf_counter()
     scratch = scratch_for(out)
     try:
-        from caps_rl.data.buffer import read_manifest
-        from caps_rl.data.dataset import dataset_info, is_dataset_dir
-
         if is_dataset_dir(cfg.data):
             held = dataset_info(cfg.data, cfg.episodes)["samples"]
             capacity = max(held, 1)

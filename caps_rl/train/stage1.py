@@ -15,7 +15,12 @@ import time
 from dataclasses import dataclass
 
 import torch
+from tqdm import tqdm
 
+from caps_rl.clustering.caps import VQClusterer
+from caps_rl.clustering.registry import label_stats
+from caps_rl.data.buffer import reassign_clusters
+from caps_rl.models.vq import code_usage
 from caps_rl.train.common import StageRunConfig, StepStats, clip_and_step, make_optimizer, resolve
 from caps_rl.train.losses import STAGE1_KEYS, finite_or_raise, model_batch
 
@@ -56,7 +61,6 @@ def run_stage1(model, buffer, cfg=None, *, optimizer=None, strategy=None) -> dic
     model.to(device).train()
     optimizer = optimizer or make_optimizer(model, cfg)
     gen = torch.Generator().manual_seed(cfg.seed if cfg.seed is not None else torch.seed() % 2**31)
-    from tqdm import tqdm
 
     step_stats = StepStats(LOG_KEYS)
     t0 = time.perf_counter()
@@ -102,11 +106,6 @@ def relabel(
     model, buffer, strategy=None, *, batch_size: int = 256, progress: bool = False
 ) -> dict[str, float]:
     """Cluster ids of every stored sample from `model`'s VQ codes; sampler updated. Returns stats."""
-    from caps_rl.clustering.caps import VQClusterer
-    from caps_rl.clustering.registry import label_stats
-    from caps_rl.data.buffer import reassign_clusters
-    from caps_rl.models.vq import code_usage
-
     t0 = time.perf_counter()
     if strategy is not None and strategy.labels == "vq":
         label = strategy.recluster(buffer, model, batch_size=batch_size, progress=progress)

@@ -40,7 +40,7 @@ def test_same_states_baseline_labels_the_states_the_collection_labels(monkeypatc
     """With the expert or the learner driving, the baseline steps through exactly the states the
     collection labelled (bit for bit): the collection labels each episode's L + 1 states (reset
     and after each step), the baseline the first L, before each replan."""
-    from caps_rl.data.collect import CollectConfig, EpisodeCollector
+    from caps_rl.data.collect import CollectorConfig, EpisodeCollector
     from caps_rl.data.synthetic import tiny_planner_config
     from caps_rl.models.planner import Planner
     from caps_rl.sim.expert import Expert
@@ -57,7 +57,7 @@ def test_same_states_baseline_labels_the_states_the_collection_labels(monkeypatc
     torch.manual_seed(0)
     planner = Planner(tiny_planner_config()).eval()
     specs = [ScenarioSpec("cut_in", 4), ScenarioSpec("stalled_vehicle", 2)]
-    cfg = CollectConfig(workers=0, progress=False, max_episode_s=3.0)
+    cfg = CollectorConfig(workers=0, progress=False, max_episode_s=3.0)
     with EpisodeCollector(cfg, planner_cfg=planner.cfg) as col:
         beta = 1.0 if driver == "expert" else 0.0
         results = list(col.collect(specs, episode_ids=[0, 1], beta=beta, planner=planner))

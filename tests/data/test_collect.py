@@ -8,7 +8,7 @@ import torch
 from tensordict import TensorDict
 
 from caps_rl.data.collect import (
-    CollectConfig,
+    CollectorConfig,
     CollectStats,
     EpisodeAssembler,
     EpisodeCollector,
@@ -17,8 +17,9 @@ from caps_rl.data.collect import (
 )
 from caps_rl.data.synthetic import tiny_planner_config
 from caps_rl.models.planner import PLANNER_IN_KEYS, Planner
+from caps_rl.sim.contract import SCENE_KEYS
 from caps_rl.sim.scenarios import Scenario, ScenarioSpec, suite
-from caps_rl.sim.scene import SCENE_KEYS, empty_scene
+from caps_rl.sim.scene import empty_scene
 
 SHORT_S = 1.6  # [s] episodes cut to 8 samples (the time limit truncates)
 
@@ -42,7 +43,7 @@ def check_episode(ep: TensorDict, episode_id: int) -> None:
 
 def test_two_workers_collect_two_short_hindsight_filled_episodes():
     specs = suite("train_mix", n_episodes=2, seed=0)
-    cfg = CollectConfig(workers=2, progress=False, max_episode_s=SHORT_S)
+    cfg = CollectorConfig(workers=2, progress=False, max_episode_s=SHORT_S)
     episodes, stats = collect_episodes(specs, cfg=cfg, episode_ids=[5, 9])
     assert [int(e["meta", "episode"][0]) for e in episodes] == [5, 9]
     for ep, spec, eid in zip(episodes, specs, (5, 9), strict=True):
@@ -54,7 +55,7 @@ def test_two_workers_collect_two_short_hindsight_filled_episodes():
     # the same jobs in this process give the same samples (workers do not change the data)
     local, _ = collect_episodes(
         specs,
-        cfg=CollectConfig(workers=0, progress=False, max_episode_s=SHORT_S),
+        cfg=CollectorConfig(workers=0, progress=False, max_episode_s=SHORT_S),
         episode_ids=[5, 9],
     )
     for a, b in zip(episodes, local, strict=True):
@@ -80,7 +81,7 @@ class FlakyScenario(Scenario):
 
 def test_env_errors_drop_the_episode_and_collection_goes_on(capfd):
     specs = [ScenarioSpec("cruise", s) for s in (0, 1, 2, 3)]
-    cfg = CollectConfig(workers=0, progress=False, max_episode_s=SHORT_S)
+    cfg = CollectorConfig(workers=0, progress=False, max_episode_s=SHORT_S)
     stats = CollectStats()
     with EpisodeCollector(cfg, env_kwargs={"scenario_factory": FlakyScenario}) as collector:
         results = {r.episode: r for r in collector.collect(specs, stats=stats)}
@@ -97,7 +98,7 @@ def test_learner_drives_when_beta_is_zero_and_states_keep_expert_labels():
     torch.manual_seed(0)
     planner = Planner(tiny_planner_config())
     specs = [ScenarioSpec("cruise", 4)]
-    cfg = CollectConfig(workers=0, progress=False, max_episode_s=1.0)
+    cfg = CollectorConfig(workers=0, progress=False, max_episode_s=1.0)
     with EpisodeCollector(cfg, planner_cfg=planner.cfg) as collector:
         stats = CollectStats()
         (res,) = list(collector.collect(specs, beta=0.0, planner=planner, stats=stats))
@@ -188,11 +189,11 @@ def test_assembler_drops_an_episode_whose_frames_were_lost():
 
 
 def test_collect_device_is_checked():
-    assert CollectConfig(device="cuda:1").device == "cuda:1"  # checked here, used in the workers
+    assert CollectorConfig(device="cuda:1").device == "cuda:1"  # checked here, used in the workers
     with pytest.raises(ValueError, match="collect.device='tpu'"):
-        CollectConfig(device="tpu")
+        CollectorConfig(device="tpu")
     with pytest.raises(ValueError, match="needs collect.backend=process"):
-        CollectConfig(backend="ray", workers=1, device="cuda")
+        CollectorConfig(backend="ray", workers=1, device="cuda")
 
 
 def test_the_policy_plans_on_its_device_from_cpu_frames():
@@ -232,7 +233,7 @@ def test_ray_backend_keeps_its_collectors_across_calls_and_equals_the_process_ba
     rounds = [([0, 1], 1.0), ([1_000_000, 1_000_001], 0.0)]  # (episode ids, beta)
 
     def collect(backend: str) -> list:
-        cfg = CollectConfig(workers=2, backend=backend, progress=False, max_episode_s=SHORT_S)
+        cfg = CollectorConfig(workers=2, backend=backend, progress=False, max_episode_s=SHORT_S)
         out, collectors = [], []
         with EpisodeCollector(cfg, planner_cfg=planner.cfg) as collector:
             for r, (ids, beta) in enumerate(rounds):
@@ -267,7 +268,7 @@ def test_a_worker_killed_with_sigkill_is_replaced_and_its_episode_dropped():
     import signal
 
     specs = [ScenarioSpec("cruise", s) for s in range(6)]
-    cfg = CollectConfig(workers=2, progress=False, max_episode_s=SHORT_S)
+    cfg = CollectorConfig(workers=2, progress=False, max_episode_s=SHORT_S)
     stats = CollectStats()
     results = {}
     killed = None
@@ -296,7 +297,9 @@ def test_several_envs_per_worker_collect_the_same_episodes_as_one():
     planner = Planner(tiny_planner_config()).eval()
 
     def collect(envs: int, beta: float) -> dict:
-        cfg = CollectConfig(workers=1, envs_per_worker=envs, progress=False, max_episode_s=SHORT_S)
+        cfg = CollectorConfig(
+            workers=1, envs_per_worker=envs, progress=False, max_episode_s=SHORT_S
+        )
         with EpisodeCollector(cfg, planner_cfg=planner.cfg) as collector:
             out = {r.episode: r for r in collector.collect(specs, beta=beta, planner=planner)}
         assert sorted(out) == [0, 1, 2, 3] and all(r.samples is not None for r in out.values())
@@ -353,6 +356,6 @@ def test_a_job_queue_that_fails_to_start_reports_its_own_error(monkeypatch):
     monkeypatch.setattr(SyncManager, "start", refuse)
     specs = [ScenarioSpec("cruise", 0)]
     with pytest.raises(RuntimeError, match="manager start refused"):
-        with EpisodeCollector(CollectConfig(workers=1, progress=False)) as collector:
+        with EpisodeCollector(CollectorConfig(workers=1, progress=False)) as collector:
             list(collector.collect(specs, beta=1.0))
     collector.close()  # again: nothing left to stop

@@ -13,7 +13,7 @@ from pathlib import Path
 import torch
 
 from caps_rl.checkpoint import load_tensordict
-from caps_rl.train.trainer import STATE_FILE
+from caps_rl.run.state import STATE_FILE
 
 ROOT = Path(__file__).resolve().parents[2]
 SCRIPT = ROOT / "scripts" / "continual_train.py"
@@ -78,7 +78,6 @@ WALL_KEYS = {
     "checkpoint_s",
     "wall_s",
     "collect_sps",
-    "wall_time_s",
 }
 
 

@@ -93,21 +93,23 @@ def main() -> None:
     elif phase == "checkpoint_write":  # half of state.pt written, then the signal (SIGKILL)
         import io
 
-        from caps_rl.train import trainer as trainer_module
+        from caps_rl.run.state import STATE_FILE
+        from caps_rl.train import checkpointing  # where state.pt is written
 
-        atomic_save = trainer_module._atomic_torch_save
+        atomic_save = checkpointing.save_checkpoint
 
-        def patched(obj, path):
-            if path.endswith(trainer_module.STATE_FILE) and f"_round_{TARGET_ROUND:04d}_" in path:
+        def patched(path, obj):
+            path = Path(path)
+            if path.name == STATE_FILE and f"_round_{TARGET_ROUND:04d}_" in str(path):
                 buf = io.BytesIO()
                 torch.save(obj, buf)
-                with open(f"{path}.tmp-{os.getpid()}", "wb") as f:
+                with open(path.with_name(f".{path.name}.tmp-{os.getpid()}"), "wb") as f:
                     f.write(buf.getvalue()[: len(buf.getvalue()) // 2])
                     f.flush()
                 fire()
-            return atomic_save(obj, path)
+            return atomic_save(path, obj)
 
-        trainer_module._atomic_torch_save = patched
+        checkpointing.save_checkpoint = patched
     else:
         raise SystemExit(f"stop_driver: unknown phase {phase!r}")
     sys.argv = [str(SCRIPT), *overrides]

@@ -96,8 +96,8 @@ def _planner_variant(path: Path, edit: Callable[[dict], None]) -> None:
 
 def plans_of_another_length(path: Path, marker: Path) -> None:
     """A planner (weights and config consistent) for 10-step plans: the scene contract has 15."""
+    from caps_rl.models.files import planner_config_from_dict
     from caps_rl.models.planner import Planner
-    from caps_rl.train.stage2 import planner_config_from_dict
 
     def edit(ckpt: dict) -> None:
         dec = ckpt["planner_cfg"]["decoder"]

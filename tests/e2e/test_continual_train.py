@@ -18,7 +18,8 @@ import pytest
 import torch
 
 from caps_rl.checkpoint import load_checkpoint, load_tensordict
-from caps_rl.train.trainer import EPISODE_STRIDE, ContinualTrainer, round_specs
+from caps_rl.run.seeding import EPISODE_STRIDE, round_specs
+from caps_rl.train.trainer import ContinualTrainer
 from runs import ROOT, SCRIPT, TINY, read_until, run_script, script_env, start_script
 
 WANDB = str(Path(sys.executable).with_name("wandb"))
@@ -50,7 +51,7 @@ def buffer_pairs(folder: Path) -> set[tuple[int, int]]:
 
 def final_pairs(run_dir: Path) -> list[tuple[int, int]]:
     """(episode, step) of the samples in the last checkpoint's buffer, rebuilt as a resume would."""
-    from caps_rl.train.trainer import STATE_FILE
+    from caps_rl.run.state import STATE_FILE
 
     ck = sorted((run_dir / "checkpoints").glob("round_*"))[-1]
     st = load_checkpoint(ck / STATE_FILE, what="trainer state")
@@ -148,7 +149,7 @@ def test_tiny_run_prints_summary_and_logs_wandb_offline(tmp_path):
         assert all(Path(p).is_file() for p in ev["probes"])
 
     # the cluster gallery of the run: one section per live cluster, largest first
-    from caps_rl.train.trainer import load_state
+    from caps_rl.run.state import load_state
 
     html_file = run_dir.parent / "clusters.html"
     res = subprocess.run(

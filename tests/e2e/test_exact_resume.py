@@ -1,4 +1,4 @@
-"""A resumed run equals an uninterrupted one, field by field (issue 11: "resume that is exact").
+"""A resumed run equals an uninterrupted one, field by field.
 
 Every run here is `scripts/continual_train.py` at the default run's model and the budget in SMALL
 (3 rounds of 6 episodes, 2 collection workers, every phase, a 4-scenario quick eval each round), with

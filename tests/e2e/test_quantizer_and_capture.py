@@ -8,7 +8,7 @@ import json
 import pytest
 import torch
 
-from caps_rl.train.trainer import load_state
+from caps_rl.run.state import load_state
 from runs import run_script, run_tool
 
 pytestmark = pytest.mark.slow

@@ -18,7 +18,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from caps_rl.train.trainer import STATE_FILE, is_leftover
+from caps_rl.run.state import STATE_FILE, is_leftover
 from runs import (
     SCRIPT,
     TINY,

@@ -9,11 +9,11 @@ def tiny_stage1(path):
     """An untrained (but deterministic) small stage I model saved as the trainer saves stage1.pt."""
     import torch
 
+    from caps_rl.checkpoint import save_checkpoint
     from caps_rl.models.decoder import DecoderConfig
     from caps_rl.models.encoder import EncoderConfig
     from caps_rl.models.planner import Stage1Config, Stage1Model
     from caps_rl.models.vq import VQConfig
-    from caps_rl.train.stage2 import save_checkpoint
 
     torch.manual_seed(0)
     cfg = Stage1Config(

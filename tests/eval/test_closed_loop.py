@@ -10,6 +10,7 @@ from eval_fakes import FakeSpec, StraightScenario, straight
 
 from caps_rl.eval import closed_loop as cl
 from caps_rl.eval import metrics as m
+from caps_rl.eval import rollout as ro
 from caps_rl.eval.policies import (
     ConstantVelocityDriver,
     Driver,
@@ -25,30 +26,30 @@ def test_leader_ttc_geometry():
     )
     sc.reset()
     # lead 50 m ahead (centre to centre), both 5 m long: gap 45 m, closing 20 - 10 = 10 m/s
-    assert cl.leader_ttc(sc) == pytest.approx(4.5)
+    assert ro.leader_ttc(sc) == pytest.approx(4.5)
     # the adjacent-lane car and the one behind do not count
     sc2 = StraightScenario(objects=[("vehicle", 20.0, 2, 0.0), ("vehicle", -20.0, 1, 30.0)])
     sc2.reset()
-    assert cl.leader_ttc(sc2) == math.inf
+    assert ro.leader_ttc(sc2) == math.inf
     # a faster leader is not closing in
     sc3 = StraightScenario(objects=[("vehicle", 30.0, 1, 25.0)])
     sc3.reset()
-    assert cl.leader_ttc(sc3) == math.inf
+    assert ro.leader_ttc(sc3) == math.inf
     # an obstacle (2 m long) 30 m ahead: gap 30 - 3.5 = 26.5 m at 20 m/s
     sc4 = StraightScenario(objects=[("obstacle", 30.0, 1, 0.0)])
     sc4.reset()
-    assert cl.leader_ttc(sc4) == pytest.approx(26.5 / 20.0)
+    assert ro.leader_ttc(sc4) == pytest.approx(26.5 / 20.0)
     # a car straddling the lane line, overlapping the ego corridor by 0.2 m, counts; 0.5 m clear does not
     sc5 = StraightScenario(objects=[("vehicle", 40.0, 1, 0.0)])
     sc5.reset()
     sc5.others[0].position[1] += 1.8
-    assert cl.leader_ttc(sc5) == pytest.approx(35.0 / 20.0)
+    assert ro.leader_ttc(sc5) == pytest.approx(35.0 / 20.0)
     sc5.others[0].position[1] += 0.7
-    assert cl.leader_ttc(sc5) == math.inf
+    assert ro.leader_ttc(sc5) == math.inf
 
 
 def test_constant_velocity_empty_road_completes():
-    log = cl.run_episode(FakeSpec(), ConstantVelocityDriver(), scenario_factory=straight())
+    log = ro.run_episode(FakeSpec(), ConstantVelocityDriver(), scenario_factory=straight())
     assert isinstance(log, m.EpisodeLog)
     assert log.completed and not log.timeout
     assert log.n_vehicle_collisions == 0 and log.n_static_collisions == 0
@@ -65,7 +66,7 @@ def test_constant_velocity_empty_road_completes():
 
 def test_constant_velocity_hits_obstacle_and_is_penalised():
     factory = straight(objects=[("obstacle", 60.0, 1, 0.0)])
-    log = cl.run_episode(FakeSpec(), ConstantVelocityDriver(), scenario_factory=factory)
+    log = ro.run_episode(FakeSpec(), ConstantVelocityDriver(), scenario_factory=factory)
     assert log.n_static_collisions == 1 and log.n_vehicle_collisions == 0
     assert not log.completed
     row = m.episode_metrics(log)
@@ -80,7 +81,7 @@ def test_idm_stops_behind_stopped_car_and_restores_road():
     factory = straight(
         objects=[("vehicle", 90.0, 0, 0.0)], lanes=1, ego_lane=0, route_length_m=200.0
     )
-    log = cl.run_episode(FakeSpec(), IDMDriver(), scenario_factory=factory)
+    log = ro.run_episode(FakeSpec(), IDMDriver(), scenario_factory=factory)
     assert log.n_vehicle_collisions == 0
     assert log.timeout and not log.completed
     assert log.speed[-1] < 0.5
@@ -99,7 +100,7 @@ def test_idm_changes_lane_around_stopped_car():
     vehicles_before = list(sc.road.vehicles)
     drv.act(sc)
     assert sc.road.vehicles == vehicles_before  # the shadow swap is undone
-    log = cl.run_episode(FakeSpec(), IDMDriver(), scenario_factory=factory)
+    log = ro.run_episode(FakeSpec(), IDMDriver(), scenario_factory=factory)
     assert log.n_vehicle_collisions == 0
     assert log.completed
 
@@ -173,7 +174,7 @@ def test_suite_records_error_rows_and_keeps_order():
 def test_episode_that_never_ends_raises():
     factory = straight(time_limit_s=1e9, route_length_m=1e9)
     with pytest.raises(RuntimeError, match="not done after 20 steps"):
-        cl.run_episode(FakeSpec(), ConstantVelocityDriver(), scenario_factory=factory, max_steps=20)
+        ro.run_episode(FakeSpec(), ConstantVelocityDriver(), scenario_factory=factory, max_steps=20)
 
 
 # ----------------------------------------------------------------------------- real scenarios
@@ -187,7 +188,7 @@ def _first(family: str):
 
 def test_real_scenario_expert_log_is_consistent_and_reproducible():
     spec = _first("stalled_vehicle")
-    log = cl.run_episode(spec, make_driver("expert"))
+    log = ro.run_episode(spec, make_driver("expert"))
     n = len(log.t)
     assert (
         n >= 2
@@ -201,14 +202,14 @@ def test_real_scenario_expert_log_is_consistent_and_reproducible():
     assert log.time_limit_s >= 15.0 and log.route_length_m > 0
     # the stalled car stands in the ego lane ahead: some finite TTC is seen
     assert np.isfinite(log.ttc).any()
-    again = cl.run_episode(spec, make_driver("expert"))
+    again = ro.run_episode(spec, make_driver("expert"))
     for name in ("x", "y", "speed", "heading", "ttc"):
         np.testing.assert_array_equal(getattr(log, name), getattr(again, name))
 
 
 def test_real_scenario_constant_velocity_hits_the_stalled_car():
     row = m.episode_metrics(
-        cl.run_episode(_first("stalled_vehicle"), make_driver("constant_velocity"))
+        ro.run_episode(_first("stalled_vehicle"), make_driver("constant_velocity"))
     )
     assert row["vehicle_collisions"] == 1 and not row["success"]
     assert row["ip"] == pytest.approx(0.60) and row["min_ttc_s"] == 0.0
@@ -237,8 +238,9 @@ def test_register_driver():
 
 def test_planner_checkpoint_drives_closed_loop(tmp_path):
     """An (untrained) planner checkpoint drives a real scenario end to end through the registry."""
+    from caps_rl.checkpoint import save_checkpoint
+    from caps_rl.models.files import planner_entries
     from caps_rl.models.planner import Planner, PlannerConfig
-    from caps_rl.train.stage2 import planner_entries, save_checkpoint
 
     path = save_checkpoint(
         tmp_path / "planner.pt", planner_entries(Planner(PlannerConfig()).eval())
@@ -252,10 +254,11 @@ def test_lockstep_batches_the_planner_and_keeps_every_outcome(tmp_path):
     """Several scenarios in lock-step (one batched planner call per replan) give the outcomes of
     running them one by one; only the last float bits of the continuous figures may move (the
     batched matrix products sum in another order), and a batch that runs twice repeats exactly."""
+    from caps_rl.checkpoint import save_checkpoint
     from caps_rl.data.synthetic import tiny_planner_config
+    from caps_rl.models.files import planner_entries
     from caps_rl.models.planner import Planner
     from caps_rl.sim.scenarios import ScenarioSpec
-    from caps_rl.train.stage2 import planner_entries, save_checkpoint
 
     planner = Planner(tiny_planner_config()).eval()
     path = save_checkpoint(tmp_path / "planner.pt", planner_entries(planner))

@@ -38,7 +38,7 @@ def test_evaluate_two_scenarios_json_and_worker_determinism(tmp_path):
     assert proc.returncode == 0, proc.stderr
     assert "overall" in proc.stdout and "DS" in proc.stdout
     res = json.loads(out.read_text())
-    assert set(res) >= {"overall", "families", "scenarios", "config", "wall_time_s"}
+    assert set(res) >= {"overall", "families", "scenarios", "config", "wall_s"}
     rows = res["scenarios"]
     assert len(rows) == 2 and all(r["status"] == "ok" for r in rows), rows
     assert res["overall"]["n"] == 2

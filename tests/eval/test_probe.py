@@ -11,8 +11,8 @@ import pytest
 from probe_fixtures import stalled_spec, tiny_stage1
 
 from caps_rl.checkpoint import CheckpointError
-from caps_rl.config import KeyframeRule
 from caps_rl.eval import probe as pr
+from caps_rl.eval.probe import KeyframeRule
 
 
 def test_distance_series():
@@ -147,8 +147,9 @@ def test_model_files_resolves_runs_and_files(tmp_path):
 
 
 def test_load_stage1_refuses_a_planner(tmp_path):
+    from caps_rl.checkpoint import save_checkpoint
+    from caps_rl.models.files import load_stage1, planner_entries
     from caps_rl.models.planner import Planner
-    from caps_rl.train.stage2 import load_stage1, planner_entries, save_checkpoint
 
     path = save_checkpoint(tmp_path / "planner.pt", planner_entries(Planner()))
     with pytest.raises(CheckpointError, match="without a stage I model") as err:

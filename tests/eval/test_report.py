@@ -9,13 +9,14 @@ import os
 import pytest
 from omegaconf import OmegaConf
 
+from caps_rl.checkpoint import write_json_atomic
 from caps_rl.eval import metrics as m
-from caps_rl.eval.config import EvalConfig, unknown_override_keys, validate
-from caps_rl.eval.report import format_table, write_json_atomic
+from caps_rl.eval.config import EvaluateConfig, unknown_override_keys, validate
+from caps_rl.eval.report import format_table
 
 
 def cfg(**kw):
-    c = OmegaConf.structured(EvalConfig)
+    c = OmegaConf.structured(EvaluateConfig)
     for k, v in kw.items():
         c[k] = v
     return c

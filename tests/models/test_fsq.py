@@ -165,7 +165,8 @@ def test_stage1_model_with_fsq_trains_and_clusters(tmp_path):
 
 
 def test_stage1_config_round_trip_and_old_configs_load_as_vq(tmp_path):
-    from caps_rl.train.stage2 import load_stage1, save_checkpoint, stage1_config_from_dict
+    from caps_rl.checkpoint import save_checkpoint
+    from caps_rl.models.files import load_stage1, stage1_config_from_dict
 
     cfg = tiny_stage1_config(fsq_levels=(4, 2))
     assert Stage1Config.from_dict(cfg.to_dict()) == cfg

@@ -10,6 +10,7 @@ from tensordict.nn import TensorDictModule
 from torchrl.collectors import Collector
 from torchrl.envs.utils import check_env_specs
 
+from caps_rl.sim.contract import FUTURE_STEPS, SCENE_KEYS, SCENE_SHAPES
 from caps_rl.sim.env import (
     INFO_KEYS,
     DrivingEnv,
@@ -17,7 +18,7 @@ from caps_rl.sim.env import (
     expert_policy,
 )
 from caps_rl.sim.scenarios import ScenarioSpec
-from caps_rl.sim.scene import FUTURE_STEPS, SCENE_KEYS, SCENE_SHAPES, fill_hindsight
+from caps_rl.sim.scene import fill_hindsight
 
 SPECS = [ScenarioSpec("cruise", 0), ScenarioSpec("stalled_vehicle", 1)]
 

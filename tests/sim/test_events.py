@@ -9,7 +9,8 @@ import pytest
 from highway_env.envs.common.observation import KinematicObservation
 
 from caps_rl.sim import events as ev
-from caps_rl.sim.scenarios import BENCH_SEED0, DT, RARE_FAMILIES, Scenario, ScenarioSpec
+from caps_rl.sim.contract import DT
+from caps_rl.sim.scenarios import BENCH_SEED0, RARE_FAMILIES, Scenario, ScenarioSpec
 
 SEEDS = (BENCH_SEED0, BENCH_SEED0 + 1)
 EXPERT_BRAKE = 8.0  # [m/s2] what a good privileged driver may brake

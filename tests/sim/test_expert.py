@@ -235,12 +235,12 @@ def test_oriented_box_overlap():
 
 
 def test_route_lane_costs_follow_lane_connectivity():
-    from caps_rl.sim.expert import _cache_for
+    from caps_rl.sim.lane_geometry import cache_for
 
     sc = Scenario(ScenarioSpec("exit", 1000000))
     roads = tuple(tuple(r[:2]) for r in sc.route)
     assert roads == (("0", "1"), ("1", "2"), ("2", "exit"))
-    costs = _cache_for(sc.road.network).route_costs(roads)
+    costs = cache_for(sc.road.network).route_costs(roads)
     exit_lane = sc.route[1][2]  # the extra lane of ("1","2") that leads into the exit
     assert costs[1][exit_lane] == 0 and costs[2][0] == 0
     np.testing.assert_array_equal(costs[1], np.abs(np.arange(len(costs[1])) - exit_lane))
@@ -256,19 +256,20 @@ def test_plan_is_deterministic():
 
 @pytest.mark.parametrize("family", ["roundabout", "merge", "exit", "intersection"])
 def test_cached_lane_paths_match_the_rebuilt_lane_sequences(family):
-    """An agent's path slices its lane sequence's cached polyline (_NetworkCache.lane_path): bit for
+    """An agent's path slices its lane sequence's cached polyline (NetworkCache.lane_path): bit for
     bit what rebuilding the sequence from the agent's station gives, on every lane of the network."""
-    from caps_rl.sim.expert import (
-        _agent_path,
-        _along,
-        _arc,
-        _cache_for,
-        _lane_s_samples,
-        _sequence_points,
+    from caps_rl.sim.expert_forecast import agent_next_road
+    from caps_rl.sim.lane_geometry import (
+        agent_path,
+        along,
+        arc_length,
+        cache_for,
+        lane_s_samples,
+        sequence_points,
     )
 
     net = Scenario(ScenarioSpec(family, 1000000)).road.network
-    cache = _cache_for(net)
+    cache = cache_for(net)
     s_t = np.linspace(0.0, 60.0, 41)
     compared = 0
     for index in [
@@ -279,14 +280,14 @@ def test_cached_lane_paths_match_the_rebuilt_lane_sequences(family):
     ]:
         lanes, cur = [index], index
         while len(lanes) < 4:  # the lanes an agent without a route follows (the straightest road)
-            nxt = Expert._agent_next_road(cache, cur, [])
+            nxt = agent_next_road(cache, cur, [])
             succ = cache.lane_successors(cur, nxt, strict=False) if nxt is not None else []
             if not succ:
                 break
             cur = (*nxt, succ[0])
             lanes.append(cur)
         lane = net.get_lane(index)
-        stations = _lane_s_samples(lane, len(cache.lane_points(index)))
+        stations = lane_s_samples(lane, len(cache.lane_points(index)))
         # before the lane, on it, exactly on and just before samples (a dropped first point), past it
         for s0 in (
             -3.0,
@@ -297,12 +298,12 @@ def test_cached_lane_paths_match_the_rebuilt_lane_sequences(family):
             stations[-1],
             lane.length + 2.0,
         ):
-            got = _agent_path(cache, tuple(lanes), float(s0), s_t)
-            pts = _sequence_points(cache, lanes, float(s0))
+            got = agent_path(cache, tuple(lanes), float(s0), s_t)
+            pts = sequence_points(cache, lanes, float(s0))
             if len(pts) < 2:
                 assert got is None
                 continue
-            xy, heading = _along(pts, _arc(pts), s_t)
+            xy, heading = along(pts, arc_length(pts), s_t)
             np.testing.assert_array_equal(got[0], xy)
             np.testing.assert_array_equal(got[1], heading)
             compared += 1
@@ -310,7 +311,8 @@ def test_cached_lane_paths_match_the_rebuilt_lane_sequences(family):
 
 
 def test_array_helpers_match_the_numpy_functions_they_replace_bit_for_bit():
-    from caps_rl.sim.expert import _circular_mean3, _gradient, _seg_value, _unwrap
+    from caps_rl.sim.expert import _circular_mean3, _gradient, _unwrap
+    from caps_rl.sim.lane_geometry import segment_value
 
     rng = np.random.default_rng(0)
     f = np.cumsum(rng.normal(size=(3, 201, 2)), axis=1)
@@ -332,4 +334,4 @@ def test_array_helpers_match_the_numpy_functions_they_replace_bit_for_bit():
     )
     values = rng.normal(size=len(arc) - 1)
     want = values[np.clip(np.searchsorted(arc, s, side="right") - 1, 0, len(values) - 1)]
-    np.testing.assert_array_equal(_seg_value(values, arc, s), want)
+    np.testing.assert_array_equal(segment_value(values, arc, s), want)

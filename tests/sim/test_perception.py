@@ -16,6 +16,7 @@ import pytest
 import torch
 from highway_env.vehicle.kinematics import Vehicle
 
+from caps_rl.sim.contract import CONTROL_STEPS_PER_REPLAN, PAD_ID, REPLAN_DT, SCENE_SHAPES
 from caps_rl.sim.perception import (
     HINDSIGHT_KEY,
     TRACK_ID_BASE,
@@ -28,15 +29,7 @@ from caps_rl.sim.perception import (
     visible_fraction,
 )
 from caps_rl.sim.scenarios import Scenario, ScenarioSpec
-from caps_rl.sim.scene import (
-    CONTROL_STEPS_PER_REPLAN,
-    PAD_ID,
-    REPLAN_DT,
-    SCENE_SHAPES,
-    SceneRecorder,
-    build_scene,
-    fill_hindsight,
-)
+from caps_rl.sim.scene import SceneRecorder, build_scene, fill_hindsight
 
 EGO = np.array([0.0, 0.0, 0.0, 20.0, 5.0, 2.0, 0.0])  # ego state at the origin, heading +x
 KEY = (0, 7)  # (family id, seed) of the synthetic scenario
@@ -434,11 +427,11 @@ def test_noisy_env_passes_its_specs_and_keeps_the_expert_and_ego_privileged():
 
 
 def test_collected_noisy_episodes_hold_the_scene_keys_only_with_true_futures():
-    from caps_rl.data.collect import SAMPLE_KEYS, CollectConfig, collect_episodes
+    from caps_rl.data.collect import SAMPLE_KEYS, CollectorConfig, collect_episodes
     from caps_rl.sim.perception import perception_kwargs
 
     specs = [ScenarioSpec("cruise", 1)]
-    cfg = CollectConfig(workers=0, progress=False, max_episode_s=3.0)
+    cfg = CollectorConfig(workers=0, progress=False, max_episode_s=3.0)
     (priv,), _ = collect_episodes(specs, cfg=cfg, episode_ids=[0])
     kwargs = perception_kwargs("noisy", NoiseParams())
     (noisy,), _ = collect_episodes(specs, cfg=cfg, episode_ids=[0], env_kwargs=kwargs)

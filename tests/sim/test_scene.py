@@ -15,21 +15,11 @@ from highway_env.vehicle.objects import Obstacle
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from caps_rl.sim import scene
+from caps_rl.sim import contract, scene
+from caps_rl.sim.contract import N_AGENTS, N_POINTS, N_POLYLINES, PAD_ID, SCENE_SHAPES
 from caps_rl.sim.control import plan_to_world, world_to_ego
 from caps_rl.sim.scenarios import Scenario, ScenarioSpec
-from caps_rl.sim.scene import (
-    N_AGENTS,
-    N_POINTS,
-    N_POLYLINES,
-    PAD_ID,
-    SCENE_SHAPES,
-    SceneRecorder,
-    build_scene,
-    empty_scene,
-    fill_hindsight,
-    to_ego_frame,
-)
+from caps_rl.sim.scene import SceneRecorder, build_scene, empty_scene, fill_hindsight, to_ego_frame
 
 
 def _scenario(family: str = "cruise", seed: int = 0) -> Scenario:
@@ -39,7 +29,7 @@ def _scenario(family: str = "cruise", seed: int = 0) -> Scenario:
 
 
 def _replan(sc: Scenario, accel: float = 0.0, steer: float = 0.0) -> None:
-    for _ in range(scene.CONTROL_STEPS_PER_REPLAN):
+    for _ in range(contract.CONTROL_STEPS_PER_REPLAN):
         sc.step(accel, steer)
 
 
@@ -59,9 +49,14 @@ def test_empty_scene_has_every_contract_key_shape_and_dtype():
     assert td["meta", "critical"].dtype == torch.bool
     assert td["cluster_id"].item() == -1
     assert (td["agents_id"] == PAD_ID).all()
-    assert scene.PAST_STEPS == 11 and scene.FUTURE_STEPS == 15 and N_AGENTS == 16
-    assert N_POLYLINES == 48 and N_POINTS == 20 and scene.ROUTE_POINTS == 20
-    assert (scene.EGO_FEATURES, scene.AGENT_FEATURES, scene.MAP_FEATURES, scene.PLAN_FEATURES) == (
+    assert contract.PAST_STEPS == 11 and contract.FUTURE_STEPS == 15 and N_AGENTS == 16
+    assert N_POLYLINES == 48 and N_POINTS == 20 and contract.ROUTE_POINTS == 20
+    assert (
+        contract.EGO_FEATURES,
+        contract.AGENT_FEATURES,
+        contract.MAP_FEATURES,
+        contract.PLAN_FEATURES,
+    ) == (
         7,
         9,
         7,
@@ -117,7 +112,7 @@ def test_ego_past_before_the_episode_start_is_extrapolated_backwards():
     rec, td = _scene_now(sc)
     ego_past = td["ego_past"].numpy()
     v = sc.ego.speed
-    expected_x = -v * scene.REPLAN_DT * np.arange(10, -1, -1)
+    expected_x = -v * contract.REPLAN_DT * np.arange(10, -1, -1)
     assert np.allclose(ego_past[:, 0], expected_x, atol=1e-4)
     assert np.allclose(ego_past[:, 5:], 0.0)
 
@@ -131,8 +126,8 @@ def test_ego_accel_and_yaw_rate_are_finite_differences():
     rec.record(sc)
     td = build_scene(rec, sc)
     accel, yaw_rate = td["ego_past"][-1, 5].item(), td["ego_past"][-1, 6].item()
-    assert accel == pytest.approx((sc.ego.speed - v0) / scene.REPLAN_DT, abs=1e-4)
-    assert yaw_rate == pytest.approx((sc.ego.heading - h0) / scene.REPLAN_DT, abs=1e-4)
+    assert accel == pytest.approx((sc.ego.speed - v0) / contract.REPLAN_DT, abs=1e-4)
+    assert yaw_rate == pytest.approx((sc.ego.heading - h0) / contract.REPLAN_DT, abs=1e-4)
     assert yaw_rate > 0, "positive steer turns right: positive yaw rate in highway-env's frame"
 
 
@@ -240,7 +235,7 @@ def test_map_polylines_ego_lane_route_flags_and_padding():
     assert n > 0 and mask[:n].all() and not mask[n:].any()
     assert (m[n:] == 0).all(), "padded polylines are zero"
     # some polyline point lies on the ego's lane centre near the origin, running along +x
-    pts = m[:n].reshape(-1, scene.MAP_FEATURES)
+    pts = m[:n].reshape(-1, contract.MAP_FEATURES)
     near = pts[pts[:, :2].norm(dim=-1) < 1.5]
     assert len(near) > 0
     assert (near[:, 2] > 0).all() and (near[:, 3].abs() < 0.05 * near[:, 2]).all()
@@ -319,7 +314,7 @@ def test_hindsight_futures_match_what_happened():
     T = 30
     for k in (0, 5, 20):
         p0, h0, _ = truth[k]["ego"]
-        for j in range(scene.FUTURE_STEPS):
+        for j in range(contract.FUTURE_STEPS):
             if k + j + 1 >= T:
                 assert not ep["ego_future_mask"][k, j]
                 assert (ep["ego_future"][k, j] == 0).all()

@@ -40,12 +40,12 @@ def test_stage1_stage2_and_relabel_on_cuda(tmp_path):
 def test_collection_plans_on_cuda_and_keeps_the_frames_on_the_cpu():
     """collect.device=cuda: the learner's planner runs on the GPU in the collecting process and
     drives both episodes; the frames and samples stay on the CPU."""
-    from caps_rl.data.collect import CollectConfig, EpisodeCollector, MixedPolicy
+    from caps_rl.data.collect import CollectorConfig, EpisodeCollector, MixedPolicy
     from caps_rl.sim.scenarios import suite
 
     planner = Planner(tiny_planner_config()).eval()
     specs = suite("train_mix", n_episodes=2, seed=0)
-    cfg = CollectConfig(workers=0, device="cuda", progress=False, max_episode_s=1.6)
+    cfg = CollectorConfig(workers=0, device="cuda", progress=False, max_episode_s=1.6)
     with EpisodeCollector(cfg, planner_cfg=planner.cfg) as col:
         results = list(col.collect(specs, episode_ids=[0, 1], beta=0.0, planner=planner))
         policies = [m for m in col._collector.policy.modules() if isinstance(m, MixedPolicy)]

@@ -5,18 +5,14 @@ from __future__ import annotations
 import pytest
 import torch
 
+from caps_rl.checkpoint import save_checkpoint
 from caps_rl.clustering import make_sampler
 from caps_rl.data.buffer import add_samples, make_buffer, reassign_clusters
 from caps_rl.data.synthetic import synthetic_scenes, tiny_planner_config
+from caps_rl.models.files import load_planner, planner_entries
 from caps_rl.models.planner import Planner
 from caps_rl.train.losses import PLANNER_KEYS
-from caps_rl.train.stage2 import (
-    Stage2RunConfig,
-    load_planner,
-    planner_entries,
-    run_stage2,
-    save_checkpoint,
-)
+from caps_rl.train.stage2 import Stage2RunConfig, run_stage2
 
 
 def filled(tmp_path, name: str, n: int = 200, **kw):

@@ -17,10 +17,14 @@ from pathlib import Path
 import pytest
 import torch
 
-from caps_rl.config import ConfigError, TrainConfig, beta_at, latest_checkpoint, to_config
+from caps_rl.checkpoint import latest_checkpoint
+from caps_rl.config import ConfigError, TrainConfig, beta_at, to_config
+from caps_rl.eval.closed_loop import eval_specs
+from caps_rl.run.seeding import round_specs
+from caps_rl.sim.contract import FUTURE_STEPS, N_POINTS, PAST_STEPS
 from caps_rl.sim.scenarios import FAMILIES, RARE_FAMILIES
-from caps_rl.sim.scene import FUTURE_STEPS, N_POINTS, PAST_STEPS, empty_scene
-from caps_rl.train.trainer import ContinualTrainer, eval_specs, round_specs
+from caps_rl.sim.scene import empty_scene
+from caps_rl.train.trainer import ContinualTrainer
 
 ROOT = Path(__file__).resolve().parents[2]
 TINY_MODEL = {
@@ -230,7 +234,7 @@ def test_script_exits_nonzero_naming_the_key(tmp_path, monkeypatch, capsys, args
 
 
 def test_cluster_stats_refuse_an_id_outside_the_clusters():
-    from caps_rl.train.trainer import cluster_stats
+    from caps_rl.train.clusters import cluster_stats
 
     stats = cluster_stats(torch.tensor([0, 2, 2, -1]), 3)
     assert stats["counts"].tolist() == [1, 0, 2] and stats["weights"].tolist() == [1.0, 0.0, 1.0]
@@ -394,7 +398,7 @@ def test_an_fsq_run_clusters_checkpoints_and_resumes(tmp_path):
 
 
 def test_a_run_saved_before_fsq_resumes_as_vq(tmp_path):
-    from caps_rl.train.trainer import STATE_FILE
+    from caps_rl.run.state import STATE_FILE
 
     tr = ContinualTrainer(tiny_cfg(tmp_path / "run"))
     tr._open_run_dir()
@@ -521,10 +525,10 @@ def test_a_noisy_run_collects_and_evaluates_under_its_noise(tmp_path, monkeypatc
     assert driver.recorder.perception.params.latency_frames == 2
     assert isinstance(driver.fork().recorder, PerceptionRecorder)
     # the planner file says what it was trained under, and evaluating it otherwise says so
-    from caps_rl.eval.config import EvalConfig
+    from caps_rl.eval.config import EvaluateConfig
     from caps_rl.eval.report import evaluate
+    from caps_rl.models.files import trained_perception
     from caps_rl.sim.perception import NoiseParams
-    from caps_rl.train.stage2 import trained_perception
 
     trained = trained_perception(seen["checkpoint"])
     assert trained == {"perception": "noisy", "noise": tr.env_kwargs["noise"]}
@@ -534,7 +538,7 @@ def test_a_noisy_run_collects_and_evaluates_under_its_noise(tmp_path, monkeypatc
         from omegaconf import OmegaConf
 
         return OmegaConf.structured(
-            EvalConfig(
+            EvaluateConfig(
                 policy="checkpoint", checkpoint=seen["checkpoint"], suite="quick", limit=1, **kw
             )
         )

@@ -1,4 +1,4 @@
-"""The cluster gallery page (caps_rl.eval.gallery), rendered in a real headless Chromium."""
+"""The cluster gallery page (caps_rl.experiments.gallery), rendered in a real headless Chromium."""
 
 from __future__ import annotations
 
@@ -11,8 +11,8 @@ import numpy as np
 import pytest
 import torch
 
-from caps_rl.eval.gallery import ClusterCard, Example, gallery_html, png_bytes
-from caps_rl.logging import render_scene
+from caps_rl.experiments.gallery import ClusterCard, Example, gallery_html, png_bytes
+from caps_rl.sim.render import render_scene
 from caps_rl.sim.scene import empty_scene
 
 BROWSERS = ("chromium", "chromium-browser", "google-chrome", "google-chrome-stable")

@@ -5,7 +5,7 @@ nothing but the page (``output=``; default ``<run_dir>/clusters_round_XXXX.html`
 data logs the buffer was built from (read-only memmaps), the sampler's saved state (its per-cluster
 draw probability) and the round's planner. Every live cluster gets a section, largest first: its
 count, share of the buffer, sampling probability, per-sample weight, family mix (a bar and the
-numbers) and a row of bird's-eye examples (``caps_rl.logging.render_scene``: the expert's plan
+numbers) and a row of bird's-eye examples (``caps_rl.sim.render.render_scene``: the expert's plan
 orange, the learner's dashed), images embedded as base64 PNG so the file stands alone.
 
 ``gallery_html(cards, title, facts)`` is the page itself, from plain ``ClusterCard`` values.
@@ -21,6 +21,14 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
+
+from caps_rl.checkpoint import reading
+from caps_rl.models.files import load_planner
+from caps_rl.run.buffer import open_run_buffer
+from caps_rl.run.state import portable_path
+from caps_rl.sim.render import render_scene
+from caps_rl.sim.scenarios import FAMILIES
+from caps_rl.train.clusters import cluster_stats, make_strategy, pick_examples, plans_of
 
 EXAMPLES = 6  # bird's-eye examples per cluster
 FAMILY_COLOURS = {  # common: greys/blues, medium: greens, rare: warm colours
@@ -143,10 +151,7 @@ def gallery_html(cards: Sequence[ClusterCard], title: str, facts: Sequence[str] 
 
 def _sampler_of(cfg, ck: str, buffer_len: int):
     """The run's sampler with its saved state (None where it has no per-cluster stats)."""
-    from caps_rl.checkpoint import reading
-    from caps_rl.train.trainer import _make_strategy
-
-    sampler = _make_strategy(cfg).sampler
+    sampler = make_strategy(cfg).sampler
     if not hasattr(sampler, "stats") or not buffer_len:
         return None
     with reading(os.path.join(ck, "sampler"), "buffer sampler state"):
@@ -163,11 +168,6 @@ def cluster_gallery(
 ) -> dict:
     """Write the gallery of ``run_dir`` (default ``<run_dir>/clusters_round_XXXX.html``); returns
     ``{"html": path, "round": r, "clusters": [(id, count), ...]}``."""
-    from caps_rl.data.run_buffer import open_run_buffer
-    from caps_rl.logging import render_scene
-    from caps_rl.sim.scenarios import FAMILIES
-    from caps_rl.train.trainer import cluster_stats, pick_examples, plans_of
-
     buf = open_run_buffer(run_dir, round_idx)
     run_dir, cfg, ids, r = buf.run_dir, buf.config, buf.cluster_ids, buf.round
     family = buf.column(("meta", "family")).numpy()
@@ -180,8 +180,6 @@ def cluster_gallery(
     learner = {}
     planner_file = os.path.join(run_dir, "models", f"round_{r:04d}", "planner.pt")
     if plans and os.path.isfile(planner_file):
-        from caps_rl.train.stage2 import load_planner
-
         learner = plans_of(load_planner(planner_file), scenes)
     labelled = max(int(counts.sum()), 1)
     cards = []
@@ -214,7 +212,7 @@ def cluster_gallery(
     p = counts[counts > 0] / labelled
     perplexity = float(np.exp(-(p * np.log(p)).sum())) if len(p) else 0.0
     facts = [
-        f"run {run_dir}",
+        f"run {portable_path(run_dir)}",
         f"round {r}",
         f"sampler {cfg.sampler.name}",
         f"buffer {buf.n} samples ({int((ids < 0).sum())} unlabelled)",

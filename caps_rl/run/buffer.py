@@ -14,15 +14,17 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+import tensordict
 import torch
 from tensordict import TensorDictBase
+
+from caps_rl.checkpoint import CHECKPOINT_MARKER, CheckpointError, latest_checkpoint
+from caps_rl.config import to_config
+from caps_rl.run.state import load_state, round_logs
 
 
 def checkpoint_dir(run_dir: str, round_idx: int | None = None) -> str:
     """The newest complete checkpoint of ``run_dir`` (or that of round ``round_idx``)."""
-    from caps_rl.checkpoint import CheckpointError
-    from caps_rl.config import CHECKPOINT_MARKER, latest_checkpoint
-
     if round_idx is None:
         ck = latest_checkpoint(run_dir)
         if ck is None:
@@ -77,8 +79,6 @@ class RunBuffer:
 
     def samples(self) -> TensorDictBase:
         """Every sample of the buffer ``[n]`` in slot order (memory: the whole buffer)."""
-        import tensordict
-
         missing = np.flatnonzero(self.where_log < 0)
         if len(missing):
             raise ValueError(f"{len(missing)} slots of {self.checkpoint} have no data log row")
@@ -96,9 +96,6 @@ class RunBuffer:
 
 def open_run_buffer(run_dir: str, round_idx: int | None = None) -> RunBuffer:
     """The buffer of ``run_dir``'s newest complete checkpoint (or round ``round_idx``'s)."""
-    from caps_rl.config import to_config
-    from caps_rl.train.trainer import load_state, round_logs
-
     run_dir = os.path.abspath(run_dir)
     ck = checkpoint_dir(run_dir, round_idx)
     st = load_state(ck)
