@@ -108,7 +108,7 @@ class CollectConfig:
     ray_address: str | None = (
         None  # null: start a local Ray instance; e.g. "auto", "ray://host:10001"
     )
-    episodes_per_round: int = 6
+    episodes_per_round: int = 8
     envs_per_worker: int = 1  # envs each worker steps together (the learner plans them as a batch)
     max_worker_restarts: int = (
         4  # per round: collectors rebuilt after a worker process died, at most
@@ -174,8 +174,8 @@ class Stage1Params:
     """Stage I every ``every`` rounds (always in round 0): warm-started re-fit, then re-cluster."""
 
     every: int = 1  # [rounds]
-    steps: int = 100
-    batch_size: int = 64
+    steps: int = 60
+    batch_size: int = 32
     lr: float = 1e-3
     weight_decay: float = 0.0
     grad_clip: float = 1.0
@@ -186,7 +186,7 @@ class Stage1Params:
 class Stage2Params:
     """Stage II planner steps per round with the configured sampler."""
 
-    steps: int = 100
+    steps: int = 300
     batch_size: int = 64
     lr: float = 1e-3
     weight_decay: float = 0.0
@@ -202,16 +202,16 @@ class EvalConfig:
     """Closed-loop evaluation of the learned planner."""
 
     every: int = 1  # [rounds] 0 = never during training
-    suite: str = "quick"
-    limit: int | None = None  # first n scenarios of the suite (null: all 44 of quick)
-    final: bool = False  # final_suite once after the last round
-    final_suite: str = "bench220"  # val for a run that only tunes (never decide on bench220)
+    suite: str = "val"  # choices are made on val; quick is a subset of bench220 (the test set)
+    limit: int | None = 11  # n scenarios round-robin over the families (null: all 110 of val)
+    final: bool = True  # final_suite once after the last round
+    final_suite: str = "val"  # bench220 only for the final tables (scripts/benchmark.py)
     final_limit: int | None = (
         None  # first n bench220 scenarios round-robin over families (null: all 220)
     )
     workers: int = 2
-    batch: int = 1  # scenarios a worker drives in lock-step, the planner planning them together
-    videos: int = 2  # failed episodes recorded as videos per evaluation (0: none)
+    batch: int = 8  # scenarios a worker drives in lock-step, the planner planning them together
+    videos: int = 1  # failed episodes recorded as videos per evaluation (0: none)
     probes: bool = True  # and the key-frame probe PNG of each (needs a stage I model)
     keyframes: KeyframeRule = field(default_factory=KeyframeRule)  # the probe's detection rule
 

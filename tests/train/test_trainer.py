@@ -60,7 +60,7 @@ def tiny_cfg(run_dir, **over) -> dict:
         "model": copy.deepcopy(TINY_MODEL),
         "stage1": {"steps": 2, "batch_size": 8, "relabel_batch_size": 32},
         "stage2": {"steps": 2, "batch_size": 8},
-        "eval": {"every": 0},
+        "eval": {"every": 0, "final": False},
         "logger": {"mode": "disabled"},
     }
     return _merge(cfg, copy.deepcopy(over))
