@@ -683,11 +683,13 @@ def _curve_points(cell: Mapping) -> dict[int, Mapping]:
 
 def summarize_curve(cells: Iterable[Mapping]) -> dict | None:
     """The learning curves of the offline cells that have one (None if none does):
-    ``{"suite": "val", "samplers": {variant: [{"steps", "draws", "seeds", "sr", "rare_sr"}]},
+    ``{"suite": "val", "samplers": {variant: [{"steps", "draws", "seeds", "sr", "rare_sr",
+    "sr_vs_uniform"}]},
     "plateau": {variant: draws}, "budget_draws": n}``. A variant's plateau is its first point
     that no later point beats: every later point's paired SR difference to it (same seeds, same
     scenarios) has a CI reaching 0 or below. The budget is the largest plateau of the variants, so
-    every variant of the size gets the same draws."""
+    every variant of the size gets the same draws. ``sr_vs_uniform``: each other variant's paired
+    SR difference to uniform at the same number of steps (None without a common seed)."""
     groups: dict[str, list[Mapping]] = {}
     for c in cells:
         if _curve_points(c):
@@ -696,6 +698,7 @@ def summarize_curve(cells: Iterable[Mapping]) -> dict | None:
         return None
     out: dict[str, list] = {}
     plateau: dict[str, int] = {}
+    points: dict[str, dict] = {}  # variant -> steps -> its cells' evals there
     for variant, group in sorted(groups.items()):
         group = sorted(group, key=lambda c: c["cell"]["seed"])
         batch = int(group[0]["config"]["stage2"]["batch_size"])
@@ -719,6 +722,15 @@ def summarize_curve(cells: Iterable[Mapping]) -> dict | None:
             if all(d is None or d[1] <= 0 for d in later):
                 plateau[variant] = n * batch
                 break
+        points[variant] = at
+    base = baseline_of()
+    for variant, pts in out.items():  # paired with uniform at the same number of steps
+        if variant != base and base in points:
+            for p in pts:
+                b = points[base].get(p["steps"])
+                p["sr_vs_uniform"] = (
+                    None if b is None else _paired(points[variant][p["steps"]], b, "val", "sr")
+                )
     return {
         "suite": "val",
         "samplers": out,
@@ -740,6 +752,12 @@ def curve_table(curve: Mapping) -> str:
             + [_fmt(by[d]["sr"]) if d in by else "–" for d in draws]
             + [f"{curve['plateau'][v]:,}" + ("" if curve["plateau_reached"][v] else " (last)")]
         )
+        if any("sr_vs_uniform" in p for p in pts):
+            rows.append(
+                [f"{LABELS.get(v, v)} - uniform, paired", _seeds(pts[0])]
+                + [_fmt(by[d].get("sr_vs_uniform")) if d in by else "–" for d in draws]
+                + [""]
+            )
     return _table(["variant", "seeds", *(f"{d:,} draws" for d in draws), "plateau"], rows)
 
 

@@ -187,3 +187,31 @@ def test_offline_learning_curve_plateau_is_the_first_point_no_later_point_beats(
     rising = summarize_curve(cells)
     assert rising["plateau"] == {"uniform": 3200} and not rising["plateau_reached"]["uniform"]
     assert summarize_curve(cells[3:]) is None
+
+
+def test_offline_learning_curve_pairs_each_point_with_uniform():
+    """caps succeeds in 8 more of 80 scenarios than uniform at every point of every seed: its
+    paired difference is +10 points there, with a CI above 0; uniform has none."""
+    from caps_rl.experiments.report import curve_table, summarize_curve
+
+    rng = np.random.default_rng(2)
+    cells = []
+    for seed in range(2):
+        uniform = {n: rng.random(80) < 0.5 for n in (100, 200, 400)}
+        caps = {n: u.copy() for n, u in uniform.items()}
+        for u in caps.values():
+            u[np.flatnonzero(~u)[:8]] = True
+        for variant, pts in (("uniform", uniform), ("caps", caps)):
+            cell = _cell(variant, seed, pts[400])
+            cell["config"] = {"stage2": {"steps": 400, "batch_size": 4}}
+            cell["curve"] = {
+                str(n): _cell(variant, seed, pts[n])["evals"]["val"] for n in (100, 200)
+            }
+            cells.append(cell)
+    curve = summarize_curve(cells)
+    for p in curve["samplers"]["caps"]:
+        mean, lo, hi = p["sr_vs_uniform"]
+        assert mean == pytest.approx(10.0) and 0.0 < lo <= mean <= hi
+    assert all("sr_vs_uniform" not in p for p in curve["samplers"]["uniform"])
+    rows = curve_table(curve).splitlines()
+    assert rows[3].startswith("| CAPS - uniform, paired | 2 | 10.0 [")
