@@ -39,12 +39,11 @@ from caps_rl.config import SAMPLERS, ConfigError, as_dict, to_config, validate
 from caps_rl.config import register as register_train
 from caps_rl.eval.closed_loop import eval_specs, evaluate_suite
 from caps_rl.experiments.offline_cell import train_offline_cell
-from caps_rl.run.state import portable_path
+from caps_rl.run.state import REPO_ROOT, portable_path
 from caps_rl.sim.perception import PERCEPTIONS, perception_kwargs
 from caps_rl.train.trainer import ContinualTrainer
 
-CONFIG_DIR = Path(__file__).resolve().parents[2] / "configs"
-REPO_ROOT = CONFIG_DIR.parent
+CONFIG_DIR = REPO_ROOT / "configs"
 EXPERT = "expert"
 FINAL_SUITES = ("val", "bench220")
 CELL_FORMAT = "caps-rl-cell/1"

@@ -39,17 +39,16 @@ from caps_rl.clustering.diagnostics import cluster_diagnostics, headline
 from caps_rl.config import ConfigError, TrainConfig, as_dict, stage1_config
 from caps_rl.data.buffer import scratch_for, stored_column, write_clusters
 from caps_rl.data.dataset import dataset_info, is_dataset_dir, load_dataset
-from caps_rl.models.files import load_stage1, planner_entries
+from caps_rl.models.files import load_stage1, planner_entries, trained_perception_entry
 from caps_rl.models.planner import Planner, PlannerConfig, Stage1Model
 from caps_rl.run import seeding
-from caps_rl.sim.perception import perception_kwargs
+from caps_rl.run.state import REPO_ROOT
 from caps_rl.train.clusters import make_strategy
 from caps_rl.train.common import make_ema, make_optimizer
 from caps_rl.train.stage1 import run_stage1
 from caps_rl.train.stage2 import run_stage2
 
 DATA_ENV = "CAPS_RL_DATA"  # where named datasets live (default: <repo>/data)
-REPO_ROOT = Path(__file__).resolve().parents[2]
 CELL_CONFIG = "offline_cell.json"
 
 
@@ -194,7 +193,7 @@ def train_offline_cell(cfg: TrainConfig, print_fn=print) -> dict:
             first = int(round(cfg.offline.uniform_first * steps))
             deployed = planner if ema is None else ema.module
 
-            trained = {"perception": "privileged", **perception_kwargs(cfg.perception, cfg.noise)}
+            trained = trained_perception_entry(cfg.perception, cfg.noise)
             snapshots: dict[str, str] = {}
 
             def snapshot(offset: int):

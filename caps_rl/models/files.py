@@ -22,6 +22,7 @@ from caps_rl.models.planner import Planner, PlannerConfig, Stage1Config, Stage1M
 from caps_rl.models.rvq import RVQConfig
 from caps_rl.models.vq import VQConfig
 from caps_rl.sim.contract import FUTURE_STEPS
+from caps_rl.sim.perception import perception_kwargs
 
 PLANNER_FORMAT = "caps-rl-planner/1"
 
@@ -90,6 +91,12 @@ def load_planner(path: str | os.PathLike, map_location: str | torch.device = "cp
             )
         raise CheckpointError(path, what, problem)
     return _checked_model(ckpt, path, what, "planner", planner_config_from_dict, Planner)
+
+
+def trained_perception_entry(perception: str, noise) -> dict:
+    """What a planner file records of the perception it was trained under (``trained_perception``
+    reads it back): the mode and, under noise, the noise parameters."""
+    return {"perception": "privileged", **perception_kwargs(perception, noise)}
 
 
 def trained_perception(path: str | os.PathLike) -> dict | None:

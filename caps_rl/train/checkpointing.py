@@ -30,7 +30,7 @@ from caps_rl.data.buffer import (
     read_writer_meta,
     stored_column,
 )
-from caps_rl.models.files import planner_entries
+from caps_rl.models.files import planner_entries, trained_perception_entry
 from caps_rl.run.state import (
     DATA_DIR,
     FROZEN_KEYS,
@@ -45,7 +45,6 @@ from caps_rl.run.state import (
     remove_leftovers,
     round_logs,
 )
-from caps_rl.sim.perception import perception_kwargs
 from caps_rl.train.clusters import make_strategy
 
 
@@ -297,10 +296,7 @@ class RoundCheckpoints:
         if os.path.isfile(os.path.join(folder, "planner.pt")):
             return folder
 
-        trained = {
-            "perception": "privileged",
-            **perception_kwargs(self.cfg.perception, self.cfg.noise),
-        }
+        trained = trained_perception_entry(self.cfg.perception, self.cfg.noise)
         save_checkpoint(
             os.path.join(folder, "planner.pt"),
             # what the learner saw in training: evaluate.py says so when it evaluates otherwise
