@@ -14,7 +14,6 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import torch
-from sklearn.cluster import KMeans, MiniBatchKMeans
 from tensordict import TensorDictBase
 
 TRAJECTORY_KEY = "expert_plan"
@@ -87,6 +86,10 @@ class KMeansClusterer:
                 f"{self.kind} k-means needs at least num_clusters={self.num_clusters} samples, "
                 f"got {len(features)}"
             )
+        # scikit-learn costs 1.5 s of import in every process (trainer, collector and eval workers)
+        # and only this fit needs it
+        from sklearn.cluster import KMeans, MiniBatchKMeans
+
         if len(features) > MINIBATCH_ABOVE:
             model = MiniBatchKMeans(
                 self.num_clusters, random_state=self.seed, n_init=N_INIT, batch_size=MINIBATCH_SIZE

@@ -93,39 +93,31 @@ def run_and_kill(run_dir: Path, at: str) -> list[str]:
     return seen
 
 
-@pytest.fixture(scope="module")
-def reference(tmp_path_factory) -> dict:
-    """The uninterrupted SMALL run."""
-    run_dir = tmp_path_factory.mktemp("reference") / "run"
-    run_to_end(run_dir)
-    return fingerprint(run_dir)
-
-
-def test_two_uninterrupted_runs_are_identical_with_one_or_two_workers(reference, tmp_path):
-    """A second SMALL run, this time with one collection worker and one eval worker, equals the
-    first (two workers each) in every field: what a run produces does not depend on timing."""
-    run_dir = tmp_path / "run"
-    run_to_end(run_dir, "collect.workers=1", "eval.workers=1")
-    diff = differences(reference, fingerprint(run_dir))
-    assert not diff, diff[:20]
-
-
 def test_a_run_killed_in_collection_in_stage2_and_after_a_checkpoint_equals_the_uninterrupted_one(
-    reference, tmp_path
+    tmp_path,
 ):
-    """One run dir, killed three times (SIGKILL of the whole process group) and resumed by the same
-    command each time: a few seconds into round 1's collection, at the start of the redone round 1's
-    stage II, and just after round 1's checkpoint is committed; the last resume runs to the end.
-    Every kill point is a resume from another state (round 0's checkpoint with a live buffer half
-    filled by round 1 / with all of round 1's samples / round 1's checkpoint), and the end must
-    equal the uninterrupted run in every field. (Chained in one run dir: three separate runs would
-    cost twice the time of the suite's longest test for the same evidence.)"""
-    run_dir = tmp_path / "run"
+    """One run dir with two collection and two eval workers, killed three times (SIGKILL of the
+    whole process group) and resumed by the same command each time: a few seconds into round 1's
+    collection, at the start of the redone round 1's stage II, and just after round 1's checkpoint
+    is committed; the last resume runs to the end. Every kill point is a resume from another state
+    (round 0's checkpoint with a live buffer half filled by round 1 / with all of round 1's samples
+    / round 1's checkpoint), and the end must equal, in every field, the uninterrupted run made
+    with one collection worker and one eval worker (in this process). So one comparison shows both
+    that a resume is exact and that what a run produces does not depend on timing or on how many
+    workers it has: a failure of either shows as a difference (to tell which, run the uninterrupted
+    SMALL command with two workers and compare it to both). (Chained in one run dir, and the
+    worker check folded into it: separate runs would cost three more SMALL runs for the same
+    evidence.)"""
+    reference_dir = tmp_path / "reference" / "run"
+    reference_dir.parent.mkdir()
+    run_to_end(reference_dir, "collect.workers=1", "eval.workers=1")
+    run_dir = tmp_path / "killed" / "run"
+    run_dir.parent.mkdir()
     for at in ("collect", "stage2", "after_checkpoint"):
         seen = "".join(run_and_kill(run_dir, at))
         if at != "collect":
             assert "resuming" in seen and "after round 0" in seen, seen[-2000:]
     res = run_to_end(run_dir)
     assert "resuming" in res.stdout and "after round 1" in res.stdout
-    diff = differences(reference, fingerprint(run_dir))
+    diff = differences(fingerprint(reference_dir), fingerprint(run_dir))
     assert not diff, diff[:20]

@@ -1,4 +1,4 @@
-"""Stops and crashes lose nothing: SIGTERM / Ctrl-C in every phase, SIGKILL inside the checkpoint
+"""Stops and crashes lose nothing: Ctrl-C, SIGTERM in every phase, SIGKILL inside the checkpoint
 write, a full disk. Each stopped run is then resumed by the same command and must end equal, field
 by field, to the uninterrupted run (a TINY two-round run with two collection and two eval workers).
 """
@@ -85,40 +85,17 @@ def _drive(run_dir: Path, phase: str, sig: str) -> subprocess.CompletedProcess:
     finally:
         if proc.poll() is None:
             os.killpg(proc.pid, signal.SIGKILL)
-    assert _group_gone(proc.pid), "processes of the stopped run are still running"
+    assert _group_gone(proc.pid), f"processes of the run stopped in {phase} are still running"
     # (after a SIGKILL of the trainer too: its workers and manager die with their parent)
     return subprocess.CompletedProcess(proc.args, proc.returncode, out, err)
 
 
-@pytest.mark.parametrize("phase", ["collect", "stage1", "stage2", "eval", "checkpoint"])
-def test_sigterm_stops_at_a_safe_point_and_the_same_command_resumes(reference, tmp_path, phase):
-    """SIGTERM in each phase of round 1: exit 143 after closing every worker, one line saying where
-    the run stands, no traceback; round 0's checkpoint kept (round 1's too when the signal came
-    inside its write: the write finishes first); the same command then ends equal to the
-    uninterrupted run."""
-    run_dir = tmp_path / "run"
-    res = _drive(run_dir, phase, "TERM")
-    assert f"stop_driver: SIGTERM in {phase}" in res.stdout, res.stdout[-2000:] + res.stderr[-2000:]
-    assert res.returncode == 128 + signal.SIGTERM, res.stdout[-2000:] + res.stderr[-3000:]
-    assert "Traceback" not in res.stderr, res.stderr[-3000:]
-    assert "stopped by SIGTERM in round 1" in res.stdout
-    assert "rerun the same command to resume" in res.stdout
-    assert _complete(run_dir, 0)
-    assert _complete(run_dir, 1) == (phase == "checkpoint")
-    assert not _leftovers(run_dir)
-
-    again = run_script(run_dir, *RUN)
-    assert again.returncode == 0, again.stderr[-3000:]
-    diff = differences(reference, fingerprint(run_dir))
-    assert not diff, diff[:20]
-
-
-def test_ctrl_c_to_the_process_group_stops_cleanly(reference, tmp_path):
-    """Ctrl-C in a terminal reaches every process of the foreground group: the workers ignore it,
-    the trainer stops (exit 130) and closes them; the rerun ends equal to the uninterrupted run."""
-    run_dir = tmp_path / "run"
+def _ctrl_c(run_dir: Path) -> subprocess.CompletedProcess:
+    """Ctrl-C as a terminal sends it: SIGINT to the whole foreground group, the collection workers
+    mid-episode."""
+    run_dir.parent.mkdir(parents=True, exist_ok=True)
     proc = start_script(
-        [str(SCRIPT), f"run_dir={run_dir}", *TINY, *RUN], tmp_path, merge_stderr=False
+        [str(SCRIPT), f"run_dir={run_dir}", *TINY, *RUN], run_dir.parent, merge_stderr=False
     )
     try:
         seen = read_until(proc, "[round 1] collect")
@@ -130,34 +107,98 @@ def test_ctrl_c_to_the_process_group_stops_cleanly(reference, tmp_path):
     finally:
         if proc.poll() is None:
             os.killpg(proc.pid, signal.SIGKILL)
-    assert _group_gone(proc.pid)
-    assert proc.returncode == 128 + signal.SIGINT, out[-2000:] + err[-3000:]
-    assert "Traceback" not in err, err[-3000:]
-    assert "stopped by SIGINT in round 1" in out
-    assert _complete(run_dir, 0) and not _complete(run_dir, 1)
-
-    again = run_script(run_dir, *RUN)
-    assert again.returncode == 0, again.stderr[-3000:]
-    diff = differences(reference, fingerprint(run_dir))
-    assert not diff, diff[:20]
+    assert _group_gone(proc.pid), "processes of the Ctrl-C'd run are still running"
+    return subprocess.CompletedProcess(proc.args, proc.returncode, out, err)
 
 
-def test_sigkill_inside_the_checkpoint_write_resumes_from_the_previous_one(reference, tmp_path):
+# The stops of one run dir, in this order, each leg the same command as the last: Ctrl-C in round
+# 1's collection (a fresh run), then SIGTERM in each phase of round 1, then SIGKILL inside round 1's
+# checkpoint write, then SIGTERM at the start of that write (which finishes first). Every leg after
+# the first is the rerun of the stop before it: it resumes from round 0's checkpoint (the last leg
+# from the one the killed write left half done) and is stopped again further on; one more rerun
+# ends the run. A stop that lost or corrupted anything carries to that end, which must equal the
+# uninterrupted run (one chained run dir costs about a third of a fresh run per stop).
+LEGS = (
+    ("ctrl_c", "INT"),
+    ("collect", "TERM"),
+    ("stage1", "TERM"),
+    ("stage2", "TERM"),
+    ("eval", "TERM"),
+    ("checkpoint_write", "KILL"),
+    ("checkpoint", "TERM"),
+)
+TERM_PHASES = [phase for phase, sig in LEGS if sig == "TERM"]
+
+
+@pytest.fixture(scope="module")
+def stopped(tmp_path_factory) -> dict:
+    """Every leg's exit, output and what it left on disk, plus the end of the final rerun."""
+    run_dir = tmp_path_factory.mktemp("stopped") / "run"
+    legs: dict = {}
+    for phase, sig in LEGS:
+        res = _ctrl_c(run_dir) if phase == "ctrl_c" else _drive(run_dir, phase, sig)
+        legs[phase] = {
+            "res": res,
+            "complete": (_complete(run_dir, 0), _complete(run_dir, 1)),
+            "leftovers": _leftovers(run_dir),
+        }
+    legs["end"] = {"res": run_script(run_dir, *RUN), "fingerprint": fingerprint(run_dir)}
+    return legs
+
+
+def _why(res: subprocess.CompletedProcess) -> str:
+    return res.stdout[-2000:] + res.stderr[-3000:]
+
+
+def test_ctrl_c_to_the_process_group_stops_cleanly(stopped):
+    """Ctrl-C in a terminal reaches every process of the foreground group: the workers ignore it,
+    the trainer stops (exit 130) and closes them, round 0's checkpoint is kept."""
+    leg = stopped["ctrl_c"]
+    res = leg["res"]
+    assert res.returncode == 128 + signal.SIGINT, _why(res)
+    assert "Traceback" not in res.stderr, res.stderr[-3000:]
+    assert "stopped by SIGINT in round 1" in res.stdout, _why(res)
+    assert leg["complete"] == (True, False)
+
+
+@pytest.mark.parametrize("phase", TERM_PHASES)
+def test_sigterm_stops_at_a_safe_point(stopped, phase):
+    """SIGTERM in each phase of round 1: exit 143 after closing every worker, one line saying where
+    the run stands, no traceback; round 0's checkpoint kept (round 1's too when the signal came
+    inside its write: the write finishes first); no temp files. The leg was itself the rerun of
+    the stop before it, so it resumed after round 0."""
+    leg = stopped[phase]
+    res = leg["res"]
+    assert f"stop_driver: SIGTERM in {phase}" in res.stdout, _why(res)
+    assert res.returncode == 128 + signal.SIGTERM, _why(res)
+    assert "Traceback" not in res.stderr, res.stderr[-3000:]
+    assert "resuming" in res.stdout and "after round 0" in res.stdout, _why(res)
+    assert "stopped by SIGTERM in round 1" in res.stdout, _why(res)
+    assert "rerun the same command to resume" in res.stdout
+    assert leg["complete"] == (True, phase == "checkpoint")
+    assert not leg["leftovers"], leg["leftovers"]
+
+
+def test_sigkill_inside_the_checkpoint_write_resumes_from_the_previous_one(stopped):
     """kill -9 while round 1's checkpoint is half written (its data log and TorchRL dumps on disk,
-    state.pt half written in the temp folder): the rerun resumes from round 0's checkpoint, removes
-    the leftovers, and ends equal to the uninterrupted run."""
-    run_dir = tmp_path / "run"
-    res = _drive(run_dir, "checkpoint_write", "KILL")
-    assert res.returncode == -signal.SIGKILL, res.stdout[-2000:] + res.stderr[-3000:]
-    assert _complete(run_dir, 0) and not (run_dir / "checkpoints" / "round_0001").exists()
-    partial = _leftovers(run_dir)
-    assert partial, "the kill should have left a half-written checkpoint"
+    state.pt half written in the temp folder): round 0's checkpoint stays the latest; the rerun
+    (the next leg) resumes from it and removes the leftovers."""
+    leg = stopped["checkpoint_write"]
+    assert leg["res"].returncode == -signal.SIGKILL, _why(leg["res"])
+    assert leg["complete"] == (True, False)
+    assert leg["leftovers"], "the kill should have left a half-written checkpoint"
+    rerun = stopped["checkpoint"]
+    assert "resuming" in rerun["res"].stdout and "after round 0" in rerun["res"].stdout
+    assert not rerun["leftovers"], rerun["leftovers"]
 
-    again = run_script(run_dir, *RUN)
-    assert again.returncode == 0, again.stderr[-3000:]
-    assert "resuming" in again.stdout and "after round 0" in again.stdout
-    assert not _leftovers(run_dir)
-    diff = differences(reference, fingerprint(run_dir))
+
+def test_the_run_stopped_in_every_phase_ends_equal_to_the_uninterrupted_one(stopped, reference):
+    """After all the stops, the same command once more: it resumes after round 1 and ends equal,
+    field by field, to the uninterrupted run."""
+    end = stopped["end"]
+    assert end["res"].returncode == 0, _why(end["res"])
+    assert "resuming" in end["res"].stdout and "after round 1" in end["res"].stdout
+    diff = differences(reference, end["fingerprint"])
     assert not diff, diff[:20]
 
 
