@@ -26,9 +26,10 @@ from omegaconf.errors import OmegaConfBaseException
 from caps_rl.checkpoint import CHECKPOINT_MARKER, latest_checkpoint
 from caps_rl.clustering.oracle import ORACLE_CLUSTERS
 from caps_rl.clustering.registry import NAMES, STRATEGIES
-from caps_rl.data.collect import BACKENDS
+from caps_rl.data.collect import WorkerSettings
 from caps_rl.data.sampler import UNLABELLED_MODES, WEIGHTINGS
 from caps_rl.device import DEVICES, is_device
+from caps_rl.errors import ConfigError
 from caps_rl.eval.probe import KeyframeRule
 from caps_rl.models.decoder import DecoderConfig
 from caps_rl.models.encoder import EncoderConfig
@@ -53,14 +54,6 @@ _WANDB_MODE_ALIASES = {
     "run": "online",
     "disabled": "disabled",
 }
-
-
-class ConfigError(ValueError):
-    """A bad config value; the message starts with the dotted key."""
-
-    def __init__(self, key: str, message: str) -> None:
-        super().__init__(f"{key}: {message}")
-        self.key = key
 
 
 # ----------------------------------------------------------------------------- groups
@@ -100,22 +93,12 @@ class SelectiveConfig:
 
 
 @dataclass
-class CollectConfig:
-    """Closed-loop DAgger collection on ``train_mix``."""
+class CollectConfig(WorkerSettings):
+    """Closed-loop DAgger collection on ``train_mix``: where it runs (``WorkerSettings``: workers,
+    backend, ray_address, envs_per_worker, max_worker_restarts, max_episode_s) and what a round
+    collects."""
 
-    workers: int = 2  # collector worker processes (or Ray actors); 0 = in the trainer's process
-    backend: str = "process"  # process | ray
-    ray_address: str | None = (
-        None  # null: start a local Ray instance; e.g. "auto", "ray://host:10001"
-    )
     episodes_per_round: int = 8
-    envs_per_worker: int = 1  # envs each worker steps together (the learner plans them as a batch)
-    max_worker_restarts: int = (
-        4  # per round: collectors rebuilt after a worker process died, at most
-    )
-    max_episode_s: float | None = (
-        None  # cap on the scenarios' time limits [s] (smoke runs); null: theirs
-    )
     beta: BetaConfig = field(default_factory=BetaConfig)
     selective: SelectiveConfig = field(default_factory=SelectiveConfig)
 
@@ -413,20 +396,9 @@ def validate(cfg: TrainConfig) -> None:
     _number("threads", cfg.threads, 0, integer=True)
 
     c = cfg.collect
-    _number("collect.workers", c.workers, 0, integer=True)
-    _number("collect.envs_per_worker", c.envs_per_worker, 1, integer=True)
+    c.check_workers("collect.")
     _number("eval.batch", cfg.eval.batch, 1, integer=True)
-    _choice("collect.backend", c.backend, BACKENDS)
-    if c.backend == "ray" and c.workers < 1:
-        raise ConfigError("collect.workers", "collect.backend=ray needs collect.workers >= 1")
-    if c.ray_address is not None and c.backend != "ray":
-        raise ConfigError(
-            "collect.ray_address", f"only applies to collect.backend=ray, not {c.backend!r}"
-        )
     _number("collect.episodes_per_round", c.episodes_per_round, 1, integer=True)
-    _number("collect.max_worker_restarts", c.max_worker_restarts, 0, integer=True)
-    if c.max_episode_s is not None:
-        _number("collect.max_episode_s", c.max_episode_s, 0.0, lo_open=True)
     b = c.beta
     _choice("collect.beta.schedule", b.schedule, BETA_SCHEDULES)
     _number("collect.beta.value", b.value, 0.0, 1.0)

@@ -17,6 +17,8 @@ limit: null
 workers: 2                # 0 = in this process
 backend: process          # process | ray (local Ray instance unless ray_address)
 ray_address: null
+envs_per_worker: 1        # envs each worker steps together
+max_worker_restarts: 4    # collectors rebuilt after a worker process died, at most
 capacity: null            # most samples the dataset may hold; null: no cap
 save_every: 25            # [episodes] per shard, written once when complete (what a crash can lose)
 max_episode_s: null       # cap on the scenarios' time limits [s] (smoke runs); null = theirs

@@ -20,7 +20,14 @@ ROOT = Path(__file__).resolve().parents[1]
 LAYERS = (
     (
         "base",
-        ("caps_rl", "caps_rl.checkpoint", "caps_rl.device", "caps_rl.threads", "caps_rl.stops"),
+        (
+            "caps_rl",
+            "caps_rl.checkpoint",
+            "caps_rl.device",
+            "caps_rl.errors",
+            "caps_rl.threads",
+            "caps_rl.stops",
+        ),
     ),
     ("sim", ("caps_rl.sim",)),
     ("models", ("caps_rl.models",)),

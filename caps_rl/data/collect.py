@@ -31,7 +31,7 @@ Failures. `CollectEnv` lets no exception out of the simulator: a reset or step t
 episode on an error frame (`info.error`), and the next reset builds a fresh `Scenario`, expert and
 tracker (the env restarts in place); the assembler drops that episode and counts it. If a worker
 process dies anyway, the collector is shut down, episodes in flight are dropped and counted, jobs
-still queued are kept, and a new collector runs them (at most `max_restarts` times per call).
+still queued are kept, and a new collector runs them (at most `max_worker_restarts` times per call).
 
 Lost frames. TorchRL 0.15's `MultiAsyncCollector` keeps a queue of one batch; a worker that cannot
 put its batch within 1 s (main process busy) collects again and that batch is gone. Measured here:
@@ -52,7 +52,7 @@ import time
 import traceback
 import warnings
 from collections.abc import Iterator, Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, fields
 from multiprocessing.managers import SyncManager
 from typing import Any
 
@@ -67,6 +67,7 @@ from torchrl.envs import SerialEnv
 from tqdm import tqdm
 
 from caps_rl.device import DEVICES, is_device
+from caps_rl.errors import ConfigError, check_int
 from caps_rl.models.planner import PLANNER_IN_KEYS, Planner
 from caps_rl.sim.contract import HINDSIGHT_KEY, SCENE_KEYS
 from caps_rl.sim.env import DrivingEnv
@@ -544,24 +545,61 @@ class CollectStats:
 
 
 @dataclass
-class CollectorConfig:
-    """How an `EpisodeCollector` collects: workers, backend, DAgger beta (a continual run fills it
-    from its ``collect`` group, ``caps_rl.config.CollectConfig``, and the round's beta)."""
+class WorkerSettings:
+    """Where and how collection runs: the fields every collection's schema shares (a continual
+    run's ``collect`` group, ``caps_rl.config.CollectConfig``; scripts/collect.py's top level,
+    ``caps_rl.train.offline.CollectRunConfig``) and the collector reads. One default each."""
 
-    workers: int = 2  # worker processes; 0 = the env runs in this process
+    workers: int = 2  # collector worker processes (or Ray actors); 0 = in this process
     backend: str = "process"  # process | ray
+    # null: start a local Ray instance; e.g. "auto", "ray://host:10001" (backend=ray only)
+    ray_address: str | None = None
+    envs_per_worker: int = 1  # envs each worker steps together (the learner plans them as a batch)
+    # collectors rebuilt after a worker process died, per call (a continual run's round), at most
+    max_worker_restarts: int = 4
+    max_episode_s: float | None = (
+        None  # cap on the scenarios' time limits [s] (smoke runs); null: theirs
+    )
+
+    def check_workers(self, prefix: str) -> None:
+        """ConfigError naming ``prefix`` + the key of the first bad field (``prefix`` is where the
+        fields sit in the caller's schema: "collect." or "")."""
+        check_int(f"{prefix}workers", self.workers, 0)
+        if self.backend not in BACKENDS:
+            raise ConfigError(
+                f"{prefix}backend",
+                f"unknown backend {self.backend!r}; valid: {', '.join(BACKENDS)}",
+            )
+        if self.backend == "ray" and self.workers < 1:
+            raise ConfigError(f"{prefix}workers", f"{prefix}backend=ray needs {prefix}workers >= 1")
+        if self.ray_address is not None and self.backend != "ray":
+            raise ConfigError(
+                f"{prefix}ray_address",
+                f"only applies to {prefix}backend=ray, not {self.backend!r}",
+            )
+        check_int(f"{prefix}envs_per_worker", self.envs_per_worker, 1)
+        check_int(f"{prefix}max_worker_restarts", self.max_worker_restarts, 0)
+        m = self.max_episode_s
+        if m is not None and (
+            isinstance(m, bool) or not isinstance(m, (int, float)) or not m > 0 or m == float("inf")
+        ):
+            raise ConfigError(f"{prefix}max_episode_s", f"must be > 0 (or null), got {m!r}")
+
+
+def worker_settings(cfg: WorkerSettings) -> dict[str, Any]:
+    """The ``WorkerSettings`` fields of a schema, as keyword arguments of a ``CollectorConfig``."""
+    return {f.name: getattr(cfg, f.name) for f in fields(WorkerSettings)}
+
+
+@dataclass
+class CollectorConfig(WorkerSettings):
+    """How an `EpisodeCollector` collects: its workers, and what a call of it draws (a continual
+    run fills it from its ``collect`` group and the round's beta)."""
+
     sync: bool = False  # process backend: MultiSyncCollector (True) or MultiAsyncCollector
     beta: float = 1.0  # probability that the expert drives an episode
     seed: int = 0  # seed of the per-episode driver draw
     frames_per_batch: int = FRAMES_PER_BATCH  # per env
-    envs_per_worker: int = (
-        1  # envs a worker steps together: the learner plans for them in one batch
-    )
-    max_restarts: int = 3  # collectors rebuilt after a worker died, per call, before giving up
-    ray_address: str | None = None  # None: start a local Ray instance
-    max_episode_s: float | None = (
-        None  # cap on the scenarios' time limits [s] (smoke runs); None: theirs
-    )
     progress: bool = True
     # where the learner's plans are computed in the workers (cpu, cuda[:n], mps); the env, the
     # expert and the frames stay on the CPU. Ray's remote collectors are given no GPU: cpu only.
@@ -575,24 +613,10 @@ class CollectorConfig:
                 f"collect.device={self.device!r} needs collect.backend=process: Ray's remote "
                 "collectors are given no GPU"
             )
-        if self.workers < 0:
-            raise ValueError(f"collect.workers must be >= 0, got {self.workers}")
-        if self.backend not in BACKENDS:
-            raise ValueError(f"collect.backend={self.backend!r}; valid: {', '.join(BACKENDS)}")
-        if self.backend == "ray" and self.workers < 1:
-            raise ValueError("collect.backend=ray needs collect.workers >= 1")
+        self.check_workers("collect.")
         if not 0.0 <= self.beta <= 1.0:
-            raise ValueError(f"collect.beta must be in [0, 1], got {self.beta}")
-        if self.envs_per_worker < 1:
-            raise ValueError(f"collect.envs_per_worker must be >= 1, got {self.envs_per_worker}")
-        if self.frames_per_batch < 1:
-            raise ValueError(f"collect.frames_per_batch must be >= 1, got {self.frames_per_batch}")
-        if self.max_restarts < 0:
-            raise ValueError(f"collect.max_restarts must be >= 0, got {self.max_restarts}")
-        if self.max_episode_s is not None and self.max_episode_s <= 0:
-            raise ValueError(
-                f"collect.max_episode_s must be > 0 (or None), got {self.max_episode_s}"
-            )
+            raise ConfigError("collect.beta", f"must be in [0, 1], got {self.beta}")
+        check_int("collect.frames_per_batch", self.frames_per_batch, 1)
 
 
 # --- the collector -------------------------------------------------------------------------------
@@ -865,9 +889,9 @@ class EpisodeCollector:
                             bar.update(1)
                             yield result
                 except Exception as exc:  # a worker died: drop what was in flight, rebuild, go on
-                    if restarts >= cfg.max_restarts:
+                    if restarts >= cfg.max_worker_restarts:
                         raise RuntimeError(
-                            f"collection failed {restarts + 1} times (max_restarts={cfg.max_restarts});"
+                            f"collection failed {restarts + 1} times (max_worker_restarts={cfg.max_worker_restarts});"
                             f" last error: {type(exc).__name__}: {exc}"
                         ) from exc
                     restarts += 1

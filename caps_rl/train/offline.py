@@ -41,7 +41,7 @@ from caps_rl.config import (
     stage1_config,
 )
 from caps_rl.data.buffer import is_buffer_dir, read_manifest, scratch_for, stored_column
-from caps_rl.data.collect import BACKENDS, CollectorConfig
+from caps_rl.data.collect import CollectorConfig, WorkerSettings, worker_settings
 from caps_rl.data.dataset import build_dataset, dataset_info, is_dataset_dir, load_dataset
 from caps_rl.eval.report import select_specs
 from caps_rl.models.files import planner_entries
@@ -65,8 +65,9 @@ SAMPLES_PER_EPISODE_MAX = int(math.ceil(MAX_EPISODE_S / 0.2)) + 1  # capacity bo
 
 
 @dataclass
-class CollectRunConfig:
-    """`scripts/collect.py`: expert episodes of a suite into a buffer directory."""
+class CollectRunConfig(WorkerSettings):
+    """`scripts/collect.py`: expert episodes of a suite into a buffer directory (where the
+    collection runs: ``WorkerSettings``, the fields a continual run's ``collect`` group shares)."""
 
     output: str = MISSING  # buffer directory (created; must be empty unless resuming or overwrite)
     suite: str = "train_mix"  # train_mix | bench220 | quick
@@ -74,14 +75,10 @@ class CollectRunConfig:
     seed: int = 0  # train_mix: seed of the draw
     families: list[str] | None = None  # keep only these families
     limit: int | None = None  # first n scenarios after the family filter
-    workers: int = 2  # collector worker processes (0: in this process)
-    backend: str = "process"  # process | ray
-    ray_address: str | None = None
     capacity: int | None = None  # most samples the dataset may hold (None: no cap)
     # [episodes] per shard: a shard is written once, atomically, when its last episode is in (what
     # a crash can lose); any prefix of the dataset loads (train_offline's `episodes`)
     save_every: int = 25
-    max_episode_s: float | None = None  # cap on the scenarios' time limits [s] (smoke runs)
     overwrite: bool = False  # replace a non-empty output that is not this collection
     progress: bool = True
     # the agents of the stored scenes: privileged (the truth) | noisy (caps_rl.sim.perception); the
@@ -194,18 +191,9 @@ def validate_collect(cfg: CollectRunConfig) -> None:
             )
     if cfg.limit is not None and cfg.limit < 1:
         raise ConfigError("limit", f"must be >= 1 (or null), got {cfg.limit}")
-    if cfg.workers < 0:
-        raise ConfigError("workers", f"must be >= 0, got {cfg.workers}")
-    if cfg.backend not in BACKENDS:
-        raise ConfigError(
-            "backend", f"unknown backend {cfg.backend!r}; valid: {', '.join(BACKENDS)}"
-        )
-    if cfg.backend == "ray" and cfg.workers < 1:
-        raise ConfigError("workers", "backend=ray needs workers >= 1")
+    cfg.check_workers("")
     if cfg.capacity is not None and cfg.capacity < 1:
         raise ConfigError("capacity", f"must be >= 1 (or null), got {cfg.capacity}")
-    if cfg.max_episode_s is not None and cfg.max_episode_s <= 0:
-        raise ConfigError("max_episode_s", f"must be > 0 (or null), got {cfg.max_episode_s}")
     if cfg.save_every < 1:
         raise ConfigError("save_every", f"must be >= 1, got {cfg.save_every}")
     if cfg.perception not in PERCEPTIONS:
@@ -247,13 +235,10 @@ def collect_dataset(cfg: Any) -> dict:
     out = _check_output_path("output", cfg.output)
     _clean_stale(out)
     ccfg = CollectorConfig(
-        workers=cfg.workers,
-        backend=cfg.backend,
-        ray_address=cfg.ray_address,
+        **worker_settings(cfg),
         beta=1.0,
         seed=cfg.seed,
         progress=cfg.progress,
-        max_episode_s=cfg.max_episode_s,
     )
     config = asdict(cfg)
     config.pop("progress")

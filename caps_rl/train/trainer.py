@@ -61,7 +61,13 @@ from caps_rl.data.buffer import (
     finite_mask,
     stored_column,
 )
-from caps_rl.data.collect import CollectorConfig, CollectStats, EpisodeCollector, in_episode_order
+from caps_rl.data.collect import (
+    CollectorConfig,
+    CollectStats,
+    EpisodeCollector,
+    in_episode_order,
+    worker_settings,
+)
 from caps_rl.data.selective import CaptureStats, keep_draws, keep_probability
 from caps_rl.eval.closed_loop import eval_specs, evaluate_spec, evaluate_suite
 from caps_rl.logging import RunLogger, make_logger
@@ -252,14 +258,9 @@ class ContinualTrainer(RoundCheckpoints, RunReport):
         if self._episode_collector is None:
             c = self.cfg.collect
             ccfg = CollectorConfig(
-                workers=c.workers,
-                envs_per_worker=c.envs_per_worker,
-                backend=c.backend,
+                **worker_settings(c),
                 seed=self.cfg.seed * 7919,
-                max_restarts=c.max_worker_restarts,
-                ray_address=c.ray_address,
                 progress=self.cfg.progress,
-                max_episode_s=c.max_episode_s,
                 # the learner's plans on `device` (a GPU with device=cuda) in worker processes;
                 # Ray's remote collectors are given no GPU and plan on their CPUs
                 device=self.cfg.device if c.backend == "process" else "cpu",
