@@ -44,7 +44,7 @@ from caps_rl.models.planner import Planner, PlannerConfig, Stage1Model
 from caps_rl.run import seeding
 from caps_rl.run.state import REPO_ROOT
 from caps_rl.train.clusters import make_strategy
-from caps_rl.train.common import make_ema, make_optimizer
+from caps_rl.train.common import make_ema, make_optimizer, phase_settings
 from caps_rl.train.stage1 import run_stage1
 from caps_rl.train.stage2 import run_stage2
 
@@ -79,15 +79,6 @@ def check_dataset(cfg: TrainConfig) -> Path:
     except ValueError as exc:
         raise ConfigError("offline.episodes", str(exc).partition(": ")[2] or str(exc)) from None
     return path
-
-
-def _phase_cfg(cfg: TrainConfig, params, salt: int) -> dict:
-    return {
-        **asdict(params),
-        "device": cfg.device,
-        "progress": cfg.progress,
-        "seed": seeding.stage_seed(cfg.seed, 0, salt),  # the trainer's round-0 seeds
-    }
 
 
 def _write_atomic(path: Path, obj: Any) -> None:
@@ -151,7 +142,7 @@ def train_offline_cell(cfg: TrainConfig, print_fn=print) -> dict:
                 stats = run_stage1(
                     model,
                     rb,
-                    _phase_cfg(cfg, cfg.stage1, seeding.STAGE1_SALT),
+                    phase_settings(cfg, cfg.stage1, 0, seeding.STAGE1_SALT),
                     optimizer=opt,
                     strategy=strategy,
                 )
@@ -215,13 +206,13 @@ def train_offline_cell(cfg: TrainConfig, print_fn=print) -> dict:
                 uniform = TensorDictReplayBuffer(
                     storage=rb.storage, sampler=RandomSampler(), batch_size=cfg.stage2.batch_size
                 )
-                run = {**_phase_cfg(cfg, cfg.stage2, seeding.STAGE2_SALT), "steps": first}
+                run = {**phase_settings(cfg, cfg.stage2, 0, seeding.STAGE2_SALT), "steps": first}
                 stats["uniform"] = run_stage2(
                     planner, opt, uniform, run, ema=ema, on_step=snapshot(0)
                 )
             if steps - first:
                 salt = seeding.STAGE2_AFTER_UNIFORM_SALT if first else seeding.STAGE2_SALT
-                run = {**_phase_cfg(cfg, cfg.stage2, salt), "steps": steps - first}
+                run = {**phase_settings(cfg, cfg.stage2, 0, salt), "steps": steps - first}
                 stats["sampler"] = run_stage2(
                     planner, opt, rb, run, strategy=strategy, ema=ema, on_step=snapshot(first)
                 )

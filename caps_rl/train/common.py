@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass, fields
+from dataclasses import asdict, dataclass, fields
 from typing import Any, TypeVar
 
 import torch
 from torch.optim.swa_utils import AveragedModel
+
+from caps_rl.run import seeding
 
 T = TypeVar("T")
 
@@ -39,6 +41,18 @@ class StageRunConfig:
             value = getattr(self, name)
             if not isinstance(value, (int, float)) or isinstance(value, bool) or value < 0:
                 raise ValueError(f"{name} must be a number >= 0, got {value!r}")
+
+
+def phase_settings(run_cfg: Any, params: Any, r: int, salt: int) -> dict[str, Any]:
+    """What one phase of round ``r`` runs with: its group of the run's config (``params``, e.g.
+    ``stage2``), the run's device and progress, and the phase's seed (``seeding.stage_seed``). The
+    trainer's rounds and an offline cell (which is round 0) both build their phases here."""
+    return {
+        **asdict(params),
+        "device": run_cfg.device,
+        "progress": run_cfg.progress,
+        "seed": seeding.stage_seed(run_cfg.seed, r, salt),
+    }
 
 
 def resolve(cfg: Any, cls: type[T], **overrides: Any) -> T:

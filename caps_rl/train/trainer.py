@@ -35,7 +35,7 @@ import shutil
 import sys
 import time
 from collections.abc import Callable, Mapping
-from dataclasses import asdict, replace
+from dataclasses import replace
 from typing import Any
 
 import numpy as np
@@ -88,7 +88,7 @@ from caps_rl.sim.perception import perception_kwargs
 from caps_rl.stops import StopGuard, StopRequested
 from caps_rl.train.checkpointing import RoundCheckpoints
 from caps_rl.train.clusters import buffer_cluster_stats, make_strategy, pick_examples, plans_of
-from caps_rl.train.common import make_ema, make_optimizer
+from caps_rl.train.common import make_ema, make_optimizer, phase_settings
 from caps_rl.train.stage1 import run_stage1
 from caps_rl.train.stage2 import run_stage2
 from caps_rl.train.summary import RunReport
@@ -325,14 +325,6 @@ class ContinualTrainer(RoundCheckpoints, RunReport):
             self.print(f"[round {r}] collect: {e}")
         return out
 
-    def _run_cfg(self, params, r: int, salt: int) -> dict:
-        return {
-            **asdict(params),
-            "device": self.cfg.device,
-            "progress": self.cfg.progress,
-            "seed": seeding.stage_seed(self.cfg.seed, r, salt),
-        }
-
     def stage1(self, r: int) -> dict:
         """Re-fit the clusterer (warm start) on the buffer, re-cluster every stored sample."""
         cfg = self.cfg
@@ -343,7 +335,7 @@ class ContinualTrainer(RoundCheckpoints, RunReport):
             stats = run_stage1(
                 self.stage1_model,
                 self.rb,
-                self._run_cfg(cfg.stage1, r, seeding.STAGE1_SALT),
+                phase_settings(cfg, cfg.stage1, r, seeding.STAGE1_SALT),
                 optimizer=self.stage1_opt,
                 strategy=self.strategy,
             )
@@ -369,7 +361,7 @@ class ContinualTrainer(RoundCheckpoints, RunReport):
             self.planner,
             self.planner_opt,
             self.rb,
-            self._run_cfg(self.cfg.stage2, r, seeding.STAGE2_SALT),
+            phase_settings(self.cfg, self.cfg.stage2, r, seeding.STAGE2_SALT),
             strategy=self.strategy,
             ema=self.planner_ema,
         )
