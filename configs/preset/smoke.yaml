@@ -3,7 +3,7 @@
 rounds: 2
 progress: false
 collect:
-  workers: 1
+  workers: 0  # in the cell's process: the grid is under test here, not the workers
   episodes_per_round: 2
   max_episode_s: 6
 buffer:
