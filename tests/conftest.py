@@ -12,3 +12,27 @@ def one_torch_thread():
     torch.set_num_threads(1)
     yield
     torch.set_num_threads(before)
+
+
+# The longest files, longest first (each runs whole on one pytest-xdist process, `--dist loadfile`):
+# started first, they overlap each other and the many short files fill in around them, so the two
+# processes finish together. A scheduling hint only: a file not listed starts later, nothing else.
+LONGEST_FIRST = (
+    "tests/e2e/test_stops.py",
+    "tests/e2e/test_exact_resume.py",
+    "tests/experiments/test_grid.py",
+    "tests/e2e/test_continual_train.py",
+)
+
+
+def pytest_collection_modifyitems(config, items):
+    """Listed files first, then files with slow tests, then the rest; file order kept otherwise."""
+    root = config.rootpath
+
+    def rank(item) -> tuple[int, int]:
+        path = item.path.relative_to(root).as_posix()
+        if path in LONGEST_FIRST:
+            return (0, LONGEST_FIRST.index(path))
+        return (1, 0) if item.get_closest_marker("slow") else (2, 0)
+
+    items.sort(key=rank)  # stable: the collection order within each rank
