@@ -41,6 +41,10 @@ TINY = [
     "logger.cluster_examples=1",
     "logger.table_clusters=4",
     "eval.final=false",  # the default's final pass over all of val is minutes
+    # a failure video re-drives the episode with rendering, a probe PNG on top: twice the cost of a
+    # TINY round's evaluation; what a video holds and that it resumes are checked where it is on
+    # (test_continual_train.py's tiny run, test_exact_resume.py's SMALL runs at the default)
+    "eval.videos=0",
 ]
 # the offline pipeline's tiny budget (train_offline) and collection (collect)
 OFFLINE_TINY = [

@@ -1,7 +1,8 @@
 """A resumed run equals an uninterrupted one, field by field.
 
 Every run here is `scripts/continual_train.py` at the default run's model and the budget in SMALL
-(3 rounds of 6 episodes, 2 collection workers, every phase, a 4-scenario quick eval each round), with
+(3 rounds of 6 episodes, 2 collection workers, every phase, a 4-scenario quick eval each round, no
+failure videos), with
 W&B disabled (the logger draws nothing the training reads) and no progress bars. SMALL pins the
 budget the default run had when the test was written, so a larger default does not make it slower.
 A run is killed with SIGKILL (the whole process group: trainer, collector workers, eval workers)
@@ -41,6 +42,10 @@ SMALL = [
     "eval.final=false",
     "eval.workers=2",
     "eval.batch=2",
+    # no failure videos: a video re-drives its episode with rendering (a third of a round here),
+    # and the fingerprint holds only the videos' paths; what a video holds is checked in
+    # test_continual_train.py's tiny run
+    "eval.videos=0",
 ]
 KILL_TIMEOUT_S = 900  # [s] a SMALL run takes 1 to 4 min on the shared 2-core machine
 

@@ -10,6 +10,8 @@ from pathlib import Path
 
 import pytest
 
+from runs import WarmScripts
+
 ROOT = Path(__file__).resolve().parents[2]
 SCRIPT = ROOT / "scripts" / "evaluate.py"
 
@@ -67,6 +69,13 @@ def test_evaluate_two_scenarios_json_and_worker_determinism(tmp_path):
         assert a["duration_s"] == pytest.approx(b["duration_s"])
 
 
+@pytest.fixture(scope="module")
+def warm():
+    scripts = WarmScripts()
+    yield scripts
+    scripts.close()
+
+
 @pytest.mark.parametrize(
     ("args", "message"),
     [
@@ -80,10 +89,22 @@ def test_evaluate_two_scenarios_json_and_worker_determinism(tmp_path):
         (["noise.latency_frames=-2"], "NoiseParams.latency_frames must be an integer >= 0, got -2"),
     ],
 )
-def test_bad_input_exits_nonzero_and_writes_nothing(tmp_path, args, message):
-    out = tmp_path / "results.json"
-    proc = run_script(*args, f"output={out}", "limit=1", timeout=120)
+def test_bad_input_exits_nonzero_and_writes_nothing(tmp_path, warm, args, message):
+    """Each bad value is the real script file run as ``__main__`` in a process of its own, forked
+    from a warm interpreter (`WarmScripts`): the imports are paid once for the table."""
+    work = tmp_path / "work"
+    work.mkdir()
+    out = work / "results.json"
+    proc = warm.run(
+        "evaluate.py",
+        *args,
+        f"output={out}",
+        "limit=1",
+        cwd=ROOT,
+        logs=tmp_path / "logs",
+        timeout=120,
+    )
     assert proc.returncode != 0
     assert message in proc.stderr, proc.stderr
     assert not out.exists()
-    assert os.listdir(tmp_path) == []
+    assert os.listdir(work) == []
