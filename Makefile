@@ -3,7 +3,8 @@ PYTHON ?= python3
 VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
-# pytest processes (pytest-xdist; a test file stays on one, so its module fixtures are built once)
+# pytest processes (pytest-xdist; a test file stays on one, so its module fixtures are built once;
+# files start in the order tests/conftest.py gives them, the longest first, not by test count)
 TEST_WORKERS ?= 2
 
 .PHONY: run test lint evaluate bench clean browser
@@ -31,7 +32,7 @@ lint: $(STAMP)
 	$(PY) -m ruff format --check caps_rl scripts tests
 
 test: lint browser
-	$(PY) -m pytest -n $(TEST_WORKERS) --dist loadfile $(ARGS); rc=$$?; \
+	$(PY) -m pytest -n $(TEST_WORKERS) --dist loadfile --no-loadscope-reorder $(ARGS); rc=$$?; \
 	if [ $$rc -eq 5 ]; then echo "pytest collected no tests: failing"; exit 1; fi; exit $$rc
 
 clean:

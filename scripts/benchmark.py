@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import sys
 
-from caps_rl.errors import ConfigError  # light: spawn's children import this file again
+from caps_rl.config import ConfigError
 
 EXIT_BAD_INPUT = 2
 

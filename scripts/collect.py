@@ -16,8 +16,12 @@ from pathlib import Path
 import hydra
 from omegaconf import DictConfig
 
+from caps_rl.train.offline import register
+
 CONFIG_DIR = str(Path(__file__).resolve().parents[1] / "configs")
 EXIT_BAD_INPUT = 2
+
+register()
 
 
 @hydra.main(version_base=None, config_path=CONFIG_DIR, config_name="collect")
@@ -33,10 +37,4 @@ def main(cfg: DictConfig) -> None:
 
 
 if __name__ == "__main__":
-    # The schema (torch, TorchRL, highway-env: about 5 s of imports) is registered here, not at the
-    # top: each 'spawn' child of the run (the collection manager and workers) imports this file again as
-    # __mp_main__, and none of them needs it.
-    from caps_rl.train.offline import register
-
-    register()
     main()

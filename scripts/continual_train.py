@@ -20,11 +20,13 @@ from pathlib import Path
 import hydra
 from omegaconf import DictConfig
 
-from caps_rl.errors import ConfigError
+from caps_rl.config import ConfigError, register
 
 CONFIG_DIR = str(Path(__file__).resolve().parents[1] / "configs")
 EXIT_BAD_INPUT = 2
 EXIT_IO_ERROR = 1
+
+register()
 
 
 def bad_input(message: str) -> None:
@@ -57,10 +59,4 @@ def main(cfg: DictConfig) -> None:
 
 
 if __name__ == "__main__":
-    # The schema (torch, TorchRL, highway-env: about 5 s of imports) is registered here, not at the
-    # top: each 'spawn' child of the run (the collection manager, the collector and eval workers) imports this file again as
-    # __mp_main__, and none of them needs it.
-    from caps_rl.config import register
-
-    register()
     main()

@@ -2,9 +2,9 @@
 
 Every run here is `scripts/continual_train.py` at the default run's model and the budget in SMALL
 (3 rounds of 6 episodes, 2 collection workers, every phase, a 4-scenario quick eval each round, no
-failure videos), with
-W&B disabled (the logger draws nothing the training reads) and no progress bars. SMALL pins the
-budget the default run had when the test was written, so a larger default does not make it slower.
+failure videos), with W&B disabled (the logger draws nothing the training reads) and no progress
+bars. SMALL pins the budget the default run had when the test was written, so a larger default
+does not make it slower.
 A run is killed with SIGKILL (the whole process group: trainer, collector workers, eval workers)
 at points of round 1, and the same command is run again after each kill. What must be equal to the
 uninterrupted run: every stored sample in every slot (all keys, cluster ids included), every
