@@ -76,7 +76,7 @@ def test_tiny_run_prints_summary_and_logs_wandb_offline(tmp_path):
     res = run_script(
         run_dir,
         "rounds=2",
-        "collect.workers=1",
+        "collect.workers=0",
         "eval.limit=1",
         "eval.workers=0",
         "eval.videos=1",
@@ -188,13 +188,15 @@ def test_sigkill_mid_round_then_resume(tmp_path):
         f"run_dir={run_dir}",
         *TINY,
         "rounds=2",
-        "collect.workers=1",
+        "collect.workers=0",
         "eval.every=0",
     ]
     proc = start_script(args[1:], tmp_path)
     try:
         seen = read_until(proc, "[round 1] stage2")
-        os.killpg(proc.pid, signal.SIGKILL)  # the trainer, its collector workers, wandb-core
+        # the trainer and wandb-core (the collection runs in the trainer: killing workers with it is
+        # test_exact_resume.py's)
+        os.killpg(proc.pid, signal.SIGKILL)
         proc.wait(timeout=60)
     finally:
         if proc.poll() is None:
@@ -207,7 +209,7 @@ def test_sigkill_mid_round_then_resume(tmp_path):
     killed_round1 = {p for p in live if p[0] >= EPISODE_STRIDE}
     assert round0 and killed_round1 and round0 <= live
 
-    res = run_script(run_dir, "rounds=2", "collect.workers=1", "eval.every=0")
+    res = run_script(run_dir, "rounds=2", "collect.workers=0", "eval.every=0")
     assert res.returncode == 0, res.stderr[-3000:]
     assert "resuming" in res.stdout
     summary = json.loads((run_dir / "summary.json").read_text())
