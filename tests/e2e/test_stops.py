@@ -236,7 +236,9 @@ def test_a_full_disk_gives_one_line_keeps_the_checkpoint_and_resumes(reference, 
         RUN_PARENT=str(parent),
         SCRIPT=str(SCRIPT),
         OUT=str(out),
-        ARGS=" ".join([*TINY, *RUN]),
+        # collection in the trainer's process: a full disk is the trainer's write, and closing the
+        # workers on a failure is the stop legs' check (the reference's two workers give the same run)
+        ARGS=" ".join([*TINY, *RUN, "collect.workers=0"]),
         PATH=f"{Path(sys.executable).parent}:{os.environ['PATH']}",
     )
     res = subprocess.run(
