@@ -1,5 +1,5 @@
-"""scripts/continual_train.py on the TINY budget with the issue-12 options: the FSQ quantiser
-(`model.quantizer=fsq`) and selective capture (`collect.selective.enabled=true`)."""
+"""scripts/continual_train.py on the TINY budget with two options of stage I and collection: the
+FSQ quantiser (`model.quantizer=fsq`) and selective capture (`collect.selective.enabled=true`)."""
 
 from __future__ import annotations
 
