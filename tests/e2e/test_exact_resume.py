@@ -1,7 +1,7 @@
 """A resumed run equals an uninterrupted one, field by field.
 
 Every run here is `scripts/continual_train.py` at the default run's model and the budget in SMALL
-(3 rounds of 6 episodes, 2 collection workers, every phase, a 4-scenario quick eval each round, no
+(3 rounds of 6 episodes, 2 collection workers, every phase, a 2-scenario quick eval each round, no
 failure videos), with W&B disabled (the logger draws nothing the training reads) and no progress
 bars. SMALL pins the budget the default run had when the test was written, so a larger default
 does not make it slower.
@@ -38,10 +38,10 @@ SMALL = [
     "stage2.ema_decay=0.9",  # the average is part of the state a resume must restore
     "eval.suite=quick",
     "eval.every=1",
-    "eval.limit=4",
+    "eval.limit=2",  # one scenario per eval worker (lock-step batches: tests/eval/test_closed_loop.py)
     "eval.final=false",
     "eval.workers=2",
-    "eval.batch=2",
+    "eval.batch=1",
     # no failure videos: a video re-drives its episode with rendering (a third of a round here),
     # and the fingerprint holds only the videos' paths; what a video holds is checked in
     # test_continual_train.py's tiny run
