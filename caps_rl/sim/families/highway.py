@@ -98,6 +98,14 @@ def _highway_rare_traffic(scn: Scenario, road: Road, rng, lane_index, n=12) -> N
     ev.clear_lane(road, lane_index, s0 - 40.0, s0 - 1.0)  # nobody tailgates the ego
 
 
+def _rare_layout(scn: Scenario, lane_index, v0: float, event, route_ratio: float) -> Layout:
+    """A rare family's layout: the ego's lane from the highway start, a route of ``route_ratio``
+    times what its start speed covers in the time limit, and the family's event."""
+    s0 = HIGHWAY_START_S
+    length = route_len(v0, scn.time_limit_s, route_ratio)
+    return Layout([lane_index], s0, s0 + length, events=[event], info={"ego_speed": v0})
+
+
 def build_stalled(scn: Scenario, road: Road, rng) -> Layout:
     """A stopped car 60 to 110 m ahead in the ego's lane; moderate traffic beside."""
     lane_index, v0 = _highway_ego(scn, rng, speed_range=(20.0, 25.0))
@@ -105,9 +113,7 @@ def build_stalled(scn: Scenario, road: Road, rng) -> Layout:
     event = ev.StalledVehicle(
         distance_m=float(rng.uniform(60.0, 110.0)), lateral_m=float(rng.uniform(-0.4, 0.4))
     )
-    s0 = HIGHWAY_START_S
-    length = route_len(v0, scn.time_limit_s, 0.65)
-    return Layout([lane_index], s0, s0 + length, events=[event], info={"ego_speed": v0})
+    return _rare_layout(scn, lane_index, v0, event, route_ratio=0.65)
 
 
 def build_accident(scn: Scenario, road: Road, rng) -> Layout:
@@ -131,9 +137,7 @@ def build_accident(scn: Scenario, road: Road, rng) -> Layout:
         ),
         offsets_m=tuple(float(o) for o in rng.uniform(-2.0, 2.0, 3)),
     )
-    s0 = HIGHWAY_START_S
-    length = route_len(v0, scn.time_limit_s, 0.6)
-    return Layout([lane_index], s0, s0 + length, events=[event], info={"ego_speed": v0})
+    return _rare_layout(scn, lane_index, v0, event, route_ratio=0.6)
 
 
 def build_hard_brake(scn: Scenario, road: Road, rng) -> Layout:
@@ -147,9 +151,7 @@ def build_hard_brake(scn: Scenario, road: Road, rng) -> Layout:
         min_speed_mps=float(rng.uniform(0.0, 4.0)),
         hold_s=float(rng.uniform(1.0, 2.5)),
     )
-    s0 = HIGHWAY_START_S
-    length = route_len(v0, scn.time_limit_s, 0.5)
-    return Layout([lane_index], s0, s0 + length, events=[event], info={"ego_speed": v0})
+    return _rare_layout(scn, lane_index, v0, event, route_ratio=0.5)
 
 
 def build_cut_in(scn: Scenario, road: Road, rng) -> Layout:
@@ -166,6 +168,4 @@ def build_cut_in(scn: Scenario, road: Road, rng) -> Layout:
         brake_mps2=float(rng.uniform(1.0, 3.0)),
         brake_s=1.0,
     )
-    s0 = HIGHWAY_START_S
-    length = route_len(v0, scn.time_limit_s, 0.6)
-    return Layout([lane_index], s0, s0 + length, events=[event], info={"ego_speed": v0})
+    return _rare_layout(scn, lane_index, v0, event, route_ratio=0.6)
