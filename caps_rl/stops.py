@@ -6,24 +6,18 @@ checkpoint being written is either committed whole or not started. `StopRequeste
 `BaseException` (as `KeyboardInterrupt` does), so no `except Exception` on the way (collection
 restarts, W&B guards) swallows it; the trainer's `finally` closes workers, Ray and the W&B run.
 
-Worker processes started inside `children_ignore_sigint()` never see SIGINT: Ctrl-C in a terminal
-reaches the whole process group, and the trainer, not each worker, decides how to stop.
+The workers never see SIGINT (`caps_rl.workers.children_ignore_sigint`): the trainer, not each
+worker, decides how a Ctrl-C stops.
 """
 
 from __future__ import annotations
 
 import contextlib
-import ctypes
-import multiprocessing
 import signal
-import sys
 import threading
 from collections.abc import Iterator
 
-from caps_rl.threads import one_math_thread
-
 STOP_SIGNALS = (signal.SIGTERM, signal.SIGINT)
-PR_SET_PDEATHSIG = 1  # linux/prctl.h
 
 
 class StopRequested(BaseException):
@@ -83,45 +77,8 @@ class StopGuard:
             raise StopRequested(self.requested)
 
 
-@contextlib.contextmanager
-def children_ignore_sigint() -> Iterator[None]:
-    """Processes started inside this block never see SIGINT: it is blocked in this thread's signal
-    mask while they start, and a child inherits the mask (fork and exec alike). The parent still
-    gets a Ctrl-C that arrives meanwhile: another thread takes it, or it is delivered on unblock."""
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
-    signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
-    try:
-        yield
-    finally:
-        signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})
-
-
-def die_with_parent() -> None:
-    """In a worker process: be killed when the process that started it dies (Linux's
-    PR_SET_PDEATHSIG), so a trainer killed with SIGKILL leaves no orphaned workers or managers.
-    Elsewhere a no-op: the workers then notice the broken pipe to their parent instead."""
-    if not sys.platform.startswith("linux") or multiprocessing.parent_process() is None:
-        return  # not a worker this process started (the trainer itself, with workers=0; Ray's)
-    try:
-        libc = ctypes.CDLL(None, use_errno=True)
-        libc.prctl(PR_SET_PDEATHSIG, signal.SIGKILL, 0, 0, 0)
-    except (OSError, AttributeError):
-        return
-
-
-def worker_init() -> None:
-    """What every worker process of a run does first: one math thread, die with the parent."""
-    die_with_parent()
-    one_math_thread()
-
-
 __all__ = [
     "STOP_SIGNALS",
     "StopGuard",
     "StopRequested",
-    "children_ignore_sigint",
-    "die_with_parent",
-    "worker_init",
 ]

@@ -14,6 +14,7 @@ import torch
 
 from caps_rl.bench.collect import format_lines, parse_args, run
 from caps_rl.bench.report import write_json
+from caps_rl.workers import use_forkserver
 
 
 def main(argv: list[str]) -> None:
@@ -26,4 +27,5 @@ def main(argv: list[str]) -> None:
 
 
 if __name__ == "__main__":
+    use_forkserver()  # workers forked from one warm server, not fresh interpreters
     main(sys.argv[1:])

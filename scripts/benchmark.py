@@ -13,6 +13,7 @@ from __future__ import annotations
 import sys
 
 from caps_rl.config import ConfigError
+from caps_rl.workers import use_forkserver
 
 EXIT_BAD_INPUT = 2
 
@@ -37,4 +38,5 @@ def main(argv: list[str]) -> None:
 
 
 if __name__ == "__main__":
+    use_forkserver()  # workers forked from one warm server, not fresh interpreters
     main(sys.argv[1:])

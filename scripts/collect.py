@@ -17,6 +17,7 @@ import hydra
 from omegaconf import DictConfig
 
 from caps_rl.train.offline import register
+from caps_rl.workers import use_forkserver
 
 CONFIG_DIR = str(Path(__file__).resolve().parents[1] / "configs")
 EXIT_BAD_INPUT = 2
@@ -37,4 +38,5 @@ def main(cfg: DictConfig) -> None:
 
 
 if __name__ == "__main__":
+    use_forkserver()  # workers forked from one warm server, not fresh interpreters
     main()

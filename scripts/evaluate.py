@@ -15,6 +15,7 @@ import hydra
 from omegaconf import DictConfig
 
 from caps_rl.eval.config import register, unknown_override_keys, valid_keys
+from caps_rl.workers import use_forkserver
 
 CONFIG_DIR = str(Path(__file__).resolve().parents[1] / "configs")
 EXIT_BAD_INPUT = 2
@@ -34,6 +35,7 @@ def main(cfg: DictConfig) -> None:
 
 
 if __name__ == "__main__":
+    use_forkserver()  # workers forked from one warm server, not fresh interpreters
     bad = unknown_override_keys(sys.argv[1:])
     if bad:
         print(

@@ -27,6 +27,7 @@ LAYERS = (
             "caps_rl.errors",
             "caps_rl.threads",
             "caps_rl.stops",
+            "caps_rl.workers",
         ),
     ),
     ("sim", ("caps_rl.sim",)),

@@ -45,7 +45,6 @@ every worker idled for two whole batches, jobs never seen are dropped too: a col
 from __future__ import annotations
 
 import functools
-import multiprocessing
 import queue as queue_lib
 import sys
 import time
@@ -72,7 +71,7 @@ from caps_rl.models.planner import PLANNER_IN_KEYS, Planner
 from caps_rl.sim.contract import HINDSIGHT_KEY, SCENE_KEYS
 from caps_rl.sim.env import DrivingEnv
 from caps_rl.sim.scene import fill_hindsight
-from caps_rl.stops import children_ignore_sigint, die_with_parent, worker_init
+from caps_rl.workers import children_ignore_sigint, die_with_parent, worker_context, worker_init
 
 BACKENDS = ("process", "ray")  # how the collection workers run: processes or Ray actors
 DRAIN_EPISODE = -1  # meta.episode of the frames an idle worker produces (discarded)
@@ -704,7 +703,7 @@ class EpisodeCollector:
                 self._jobs, self._weights = queue_lib.Queue(), {}
             else:
                 with children_ignore_sigint():  # the trainer decides how a Ctrl-C stops
-                    manager = SyncManager(ctx=multiprocessing.get_context("spawn"))
+                    manager = SyncManager(ctx=worker_context())
                     # kept only once started: a manager that failed to start has no shutdown(),
                     # and close() must not hide the start's own error behind an AttributeError
                     manager.start(die_with_parent)

@@ -1,10 +1,10 @@
 """Closed-loop suites: a list of scenarios with one policy -> metric rows (``caps_rl.eval.rollout``
 drives each one).
 
-``run_suite`` fans scenarios out to worker processes ('spawn': no inherited simulator state, the
-same code path on every OS). Each worker builds its own driver once and resets it per episode, and
-every ``Scenario`` is deterministic from its spec, so a row does not depend on which worker ran
-it. A scenario that raises becomes an error row (DS 0, a failure) instead of ending the suite.
+``run_suite`` fans scenarios out to worker processes (``caps_rl.workers.worker_context``: never
+forked from this process, so no inherited simulator state). Each worker builds its own driver once
+and resets it per episode, and every ``Scenario`` is deterministic from its spec, so a row does not
+depend on which worker ran it. A scenario that raises becomes an error row (DS 0, a failure) instead of ending the suite.
 """
 
 from __future__ import annotations
@@ -15,7 +15,6 @@ import traceback
 from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from concurrent.futures.process import BrokenProcessPool
-from multiprocessing import get_context
 from typing import Any
 
 import numpy as np
@@ -35,7 +34,7 @@ from caps_rl.eval.rollout import (
 from caps_rl.models.files import load_stage1
 from caps_rl.sim.contract import DT
 from caps_rl.sim.scenarios import FAMILIES, suite
-from caps_rl.stops import children_ignore_sigint, worker_init
+from caps_rl.workers import children_ignore_sigint, worker_context, worker_init
 
 # ----------------------------------------------------------------------------- per-step measurements
 
@@ -215,7 +214,7 @@ def run_suite(
     """Run every spec closed loop; rows in the order of ``specs``.
 
     ``policy`` is a registry name (``make_driver``) or a picklable driver factory. ``workers`` <= 1
-    runs in this process; more uses that many 'spawn' worker processes. ``batch`` > 1 hands each
+    runs in this process; more uses that many worker processes. ``batch`` > 1 hands each
     worker runs of that many consecutive scenarios, driven in lock-step so that a learned planner
     plans for all of them in one batch (rule-based drivers run them one after the other). A
     scenario that raises, or a worker that dies, gives an error row for that scenario.
@@ -245,7 +244,7 @@ def run_suite(
                     rows[i] = row
                 bar.update(len(chunk))
         else:
-            ctx = get_context("spawn")
+            ctx = worker_context()
             pool = ProcessPoolExecutor(
                 max_workers=min(workers, len(chunks)), mp_context=ctx, initializer=worker_init
             )
