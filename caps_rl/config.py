@@ -13,7 +13,6 @@ The model sizes reuse the models' own dataclasses (``EncoderConfig``, ``DecoderC
 
 from __future__ import annotations
 
-import math
 import os
 import re
 from dataclasses import asdict, dataclass, field, replace
@@ -29,7 +28,7 @@ from caps_rl.clustering.registry import NAMES, STRATEGIES
 from caps_rl.data.collect import WorkerSettings
 from caps_rl.data.sampler import UNLABELLED_MODES, WEIGHTINGS
 from caps_rl.device import DEVICES, is_device
-from caps_rl.errors import ConfigError
+from caps_rl.errors import ConfigError, check_number
 from caps_rl.eval.probe import KeyframeRule
 from caps_rl.models.decoder import DecoderConfig
 from caps_rl.models.encoder import EncoderConfig
@@ -313,32 +312,10 @@ def to_config(cfg: Any) -> TrainConfig:
     return obj
 
 
-def _number(
-    key: str,
-    value,
-    lo: float | None = None,
-    hi: float | None = None,
-    *,
-    lo_open: bool = False,
-    hi_open: bool = False,
-    integer: bool = False,
-) -> None:
-    kind = "an integer" if integer else "a number"
-    ok_type = isinstance(value, int) if integer else isinstance(value, (int, float))
-    if isinstance(value, bool) or not ok_type:
-        raise ConfigError(key, f"must be {kind}, got {value!r}")
-    if not integer and not math.isfinite(value):
-        raise ConfigError(key, f"must be finite, got {value!r}")
-    if lo is not None and (value <= lo if lo_open else value < lo):
-        raise ConfigError(key, f"must be {'>' if lo_open else '>='} {lo}, got {value!r}")
-    if hi is not None and (value >= hi if hi_open else value > hi):
-        raise ConfigError(key, f"must be {'<' if hi_open else '<='} {hi}, got {value!r}")
-
-
 def _snapshots(steps: list, total) -> None:
     """``offline.snapshots``: integers, strictly ascending, each in [1, stage2.steps)."""
     for i, n in enumerate(steps):
-        _number(f"offline.snapshots[{i}]", n, 1, integer=True)
+        check_number(f"offline.snapshots[{i}]", n, 1, integer=True)
         if n >= total:
             raise ConfigError(
                 f"offline.snapshots[{i}]",
@@ -371,19 +348,19 @@ def logger_mode(cfg: LoggerConfig) -> str:
 
 def validate(cfg: TrainConfig) -> None:
     """Ranges, names and cross-key consistency; ConfigError naming the first bad key."""
-    _number("rounds", cfg.rounds, 1, integer=True)
+    check_number("rounds", cfg.rounds, 1, integer=True)
     if not isinstance(cfg.run_dir, str) or not cfg.run_dir.strip():
         raise ConfigError("run_dir", f"must be a non-empty path, got {cfg.run_dir!r}")
     if os.path.exists(cfg.run_dir) and not os.path.isdir(cfg.run_dir):
         raise ConfigError("run_dir", f"{cfg.run_dir!r} exists and is not a directory")
-    _number("seed", cfg.seed, 0, integer=True)
+    check_number("seed", cfg.seed, 0, integer=True)
     if not is_device(cfg.device):
         raise ConfigError("device", f"unknown device {cfg.device!r}; valid: {DEVICES}")
-    _number("keep_checkpoints", cfg.keep_checkpoints, 1, integer=True)
+    check_number("keep_checkpoints", cfg.keep_checkpoints, 1, integer=True)
     off = cfg.offline
     if off.episodes is not None:
-        _number("offline.episodes", off.episodes, 1, integer=True)
-    _number("offline.uniform_first", off.uniform_first, 0.0, 1.0)
+        check_number("offline.episodes", off.episodes, 1, integer=True)
+    check_number("offline.uniform_first", off.uniform_first, 0.0, 1.0)
     _snapshots(list(off.snapshots), cfg.stage2.steps)
     _choice("perception", cfg.perception, PERCEPTIONS)
     if not isinstance(cfg.noise, NoiseParams):
@@ -393,30 +370,30 @@ def validate(cfg: TrainConfig) -> None:
     except ValueError as exc:
         m = re.match(r"NoiseParams\.(\w+)", str(exc))
         raise ConfigError(f"noise.{m[1]}" if m else "noise", str(exc)) from None
-    _number("threads", cfg.threads, 0, integer=True)
+    check_number("threads", cfg.threads, 0, integer=True)
 
     c = cfg.collect
     c.check_workers("collect.")
-    _number("eval.batch", cfg.eval.batch, 1, integer=True)
-    _number("collect.episodes_per_round", c.episodes_per_round, 1, integer=True)
+    check_number("eval.batch", cfg.eval.batch, 1, integer=True)
+    check_number("collect.episodes_per_round", c.episodes_per_round, 1, integer=True)
     b = c.beta
     _choice("collect.beta.schedule", b.schedule, BETA_SCHEDULES)
-    _number("collect.beta.value", b.value, 0.0, 1.0)
-    _number("collect.beta.decay", b.decay, 0.0, 1.0)
-    _number("collect.beta.decay_rounds", b.decay_rounds, 1, integer=True)
-    _number("collect.beta.min", b.min, 0.0, 1.0)
+    check_number("collect.beta.value", b.value, 0.0, 1.0)
+    check_number("collect.beta.decay", b.decay, 0.0, 1.0)
+    check_number("collect.beta.decay_rounds", b.decay_rounds, 1, integer=True)
+    check_number("collect.beta.min", b.min, 0.0, 1.0)
     sel = c.selective
     if not isinstance(sel.enabled, bool):
         raise ConfigError("collect.selective.enabled", f"must be a bool, got {sel.enabled!r}")
-    _number("collect.selective.target_share", sel.target_share, 0.0, 1.0, lo_open=True)
-    _number("collect.selective.min_keep", sel.min_keep, 0.0, 1.0)
+    check_number("collect.selective.target_share", sel.target_share, 0.0, 1.0, lo_open=True)
+    check_number("collect.selective.min_keep", sel.min_keep, 0.0, 1.0)
     _choice("collect.selective.labeler", sel.labeler, SELECTIVE_LABELERS)
 
-    _number("buffer.capacity", cfg.buffer.capacity, 1, integer=True)
+    check_number("buffer.capacity", cfg.buffer.capacity, 1, integer=True)
 
     s = cfg.sampler
     _choice("sampler.name", s.name, SAMPLERS)
-    _number("sampler.num_clusters", s.num_clusters, 2, integer=True)
+    check_number("sampler.num_clusters", s.num_clusters, 2, integer=True)
     if s.name == "caps_oracle":
         if s.num_clusters < ORACLE_CLUSTERS:
             raise ConfigError(
@@ -424,18 +401,18 @@ def validate(cfg: TrainConfig) -> None:
                 f"{s.num_clusters} is below the {ORACLE_CLUSTERS} (family, critical) clusters "
                 "of sampler.name=caps_oracle",
             )
-    _number("sampler.alpha", s.alpha, 0.0)
-    _number("sampler.beta", s.beta, 0.0, 1.0)
+    check_number("sampler.alpha", s.alpha, 0.0)
+    check_number("sampler.beta", s.beta, 0.0, 1.0)
     _choice("sampler.weighting", s.weighting, WEIGHTINGS)
     if s.weighting == "nested":
-        _number("sampler.nested_inner", s.nested_inner, 1, integer=True)
+        check_number("sampler.nested_inner", s.nested_inner, 1, integer=True)
         if s.num_clusters % s.nested_inner:
             raise ConfigError(
                 "sampler.nested_inner",
                 f"{s.nested_inner} must divide sampler.num_clusters={s.num_clusters} (ids are "
                 "outer * nested_inner + inner)",
             )
-    _number(
+    check_number(
         "sampler.effective_number_beta",
         s.effective_number_beta,
         0.0,
@@ -446,10 +423,10 @@ def validate(cfg: TrainConfig) -> None:
     if isinstance(s.unlabelled_priority, str):
         _choice("sampler.unlabelled_priority", s.unlabelled_priority, UNLABELLED_MODES)
     else:
-        _number("sampler.unlabelled_priority", s.unlabelled_priority, 0.0)
-    _number("sampler.per_alpha", s.per_alpha, 0.0)
-    _number("sampler.per_beta", s.per_beta, 0.0, 1.0)
-    _number("sampler.per_eps", s.per_eps, 0.0, lo_open=True)
+        check_number("sampler.unlabelled_priority", s.unlabelled_priority, 0.0)
+    check_number("sampler.per_alpha", s.per_alpha, 0.0)
+    check_number("sampler.per_beta", s.per_beta, 0.0, 1.0)
+    check_number("sampler.per_eps", s.per_eps, 0.0, lo_open=True)
     m = cfg.model
     _choice("model.quantizer", m.quantizer, QUANTIZERS)
     _choice("model.stage1_future", m.stage1_future, STAGE1_FUTURES)
@@ -465,28 +442,28 @@ def validate(cfg: TrainConfig) -> None:
             )
         check_codes(m, s.num_clusters, f"for collect.selective with sampler={s.name}")
 
-    _number("model.vq_weight", cfg.model.vq_weight, 0.0)
+    check_number("model.vq_weight", cfg.model.vq_weight, 0.0)
 
     for name, st in (("stage1", cfg.stage1), ("stage2", cfg.stage2)):
-        _number(f"{name}.steps", st.steps, 0, integer=True)
-        _number(f"{name}.batch_size", st.batch_size, 1, integer=True)
-        _number(f"{name}.lr", st.lr, 0.0, lo_open=True)
-        _number(f"{name}.weight_decay", st.weight_decay, 0.0)
-        _number(f"{name}.grad_clip", st.grad_clip, 0.0)
-    _number("stage2.ema_decay", cfg.stage2.ema_decay, 0.0, 1.0, hi_open=True)
-    _number("stage1.every", cfg.stage1.every, 1, integer=True)
-    _number("stage1.relabel_batch_size", cfg.stage1.relabel_batch_size, 1, integer=True)
+        check_number(f"{name}.steps", st.steps, 0, integer=True)
+        check_number(f"{name}.batch_size", st.batch_size, 1, integer=True)
+        check_number(f"{name}.lr", st.lr, 0.0, lo_open=True)
+        check_number(f"{name}.weight_decay", st.weight_decay, 0.0)
+        check_number(f"{name}.grad_clip", st.grad_clip, 0.0)
+    check_number("stage2.ema_decay", cfg.stage2.ema_decay, 0.0, 1.0, hi_open=True)
+    check_number("stage1.every", cfg.stage1.every, 1, integer=True)
+    check_number("stage1.relabel_batch_size", cfg.stage1.relabel_batch_size, 1, integer=True)
 
     e = cfg.eval
-    _number("eval.every", e.every, 0, integer=True)
+    check_number("eval.every", e.every, 0, integer=True)
     _choice("eval.suite", e.suite, EVAL_SUITES)
     if e.limit is not None:
-        _number("eval.limit", e.limit, 1, integer=True)
+        check_number("eval.limit", e.limit, 1, integer=True)
     _choice("eval.final_suite", e.final_suite, EVAL_SUITES)
     if e.final_limit is not None:
-        _number("eval.final_limit", e.final_limit, 1, integer=True)
-    _number("eval.workers", e.workers, 0, integer=True)
-    _number("eval.videos", e.videos, 0, integer=True)
+        check_number("eval.final_limit", e.final_limit, 1, integer=True)
+    check_number("eval.workers", e.workers, 0, integer=True)
+    check_number("eval.videos", e.videos, 0, integer=True)
 
     lg = cfg.logger
     if lg.mode is not None:
@@ -494,8 +471,8 @@ def validate(cfg: TrainConfig) -> None:
     logger_mode(lg)
     if not isinstance(lg.project, str) or not lg.project:
         raise ConfigError("logger.project", f"must be a non-empty name, got {lg.project!r}")
-    _number("logger.cluster_examples", lg.cluster_examples, 0, integer=True)
-    _number("logger.table_clusters", lg.table_clusters, 0, integer=True)
+    check_number("logger.cluster_examples", lg.cluster_examples, 0, integer=True)
+    check_number("logger.table_clusters", lg.table_clusters, 0, integer=True)
 
     check_resume(cfg)
 
