@@ -73,42 +73,43 @@ def _complete(run_dir: Path, r: int) -> bool:
     return True
 
 
-def _drive(run_dir: Path, phase: str, sig: str) -> subprocess.CompletedProcess:
+def _stopped_run(
+    argv: list[str], run_dir: Path, what: str, stop=None
+) -> subprocess.CompletedProcess:
+    """Start the script in a process group of its own, let ``stop(proc)`` stop it (or the driver
+    stop itself) and return its (out, err); then no process of the group may be left."""
     run_dir.parent.mkdir(parents=True, exist_ok=True)
-    proc = start_script(
-        [str(DRIVER), phase, sig, f"run_dir={run_dir}", *TINY, *RUN],
-        run_dir.parent,
-        merge_stderr=False,
-    )
+    proc = start_script(argv, run_dir.parent, merge_stderr=False)
     try:
-        out, err = proc.communicate(timeout=600)
+        out, err = proc.communicate(timeout=600) if stop is None else stop(proc)
     finally:
         if proc.poll() is None:
             os.killpg(proc.pid, signal.SIGKILL)
-    assert _group_gone(proc.pid), f"processes of the run stopped in {phase} are still running"
+    assert _group_gone(proc.pid), f"processes of {what} are still running"
     # (after a SIGKILL of the trainer too: its workers and manager die with their parent)
     return subprocess.CompletedProcess(proc.args, proc.returncode, out, err)
+
+
+def _drive(run_dir: Path, phase: str, sig: str) -> subprocess.CompletedProcess:
+    argv = [str(DRIVER), phase, sig, f"run_dir={run_dir}", *TINY, *RUN]
+    return _stopped_run(argv, run_dir, f"the run stopped in {phase}")
 
 
 def _ctrl_c(run_dir: Path) -> subprocess.CompletedProcess:
     """Ctrl-C as a terminal sends it: SIGINT to the whole foreground group, the collection workers
     mid-episode."""
-    run_dir.parent.mkdir(parents=True, exist_ok=True)
-    proc = start_script(
-        [str(SCRIPT), f"run_dir={run_dir}", *TINY, *RUN], run_dir.parent, merge_stderr=False
-    )
-    try:
+
+    def stop(proc) -> tuple[str, str]:
         seen = read_until(proc, "[round 1] collect")
         time.sleep(2.0)  # the workers are mid-episode
         os.killpg(proc.pid, signal.SIGINT)
         out = "".join(seen) + proc.stdout.read()
         err = proc.stderr.read()
         proc.wait(timeout=120)
-    finally:
-        if proc.poll() is None:
-            os.killpg(proc.pid, signal.SIGKILL)
-    assert _group_gone(proc.pid), "processes of the Ctrl-C'd run are still running"
-    return subprocess.CompletedProcess(proc.args, proc.returncode, out, err)
+        return out, err
+
+    argv = [str(SCRIPT), f"run_dir={run_dir}", *TINY, *RUN]
+    return _stopped_run(argv, run_dir, "the Ctrl-C'd run", stop)
 
 
 # The stops of one run dir, in this order, each leg the same command as the last: Ctrl-C in round
