@@ -2,6 +2,7 @@
 
     python scripts/benchmark.py preset=bench samplers=[uniform,endpoint,anchor,per,caps] seeds=[0,1,2]
     python scripts/benchmark.py report preset=bench        # docs/results.md from results/bench/*.json
+                                                           # and the offline_<n> presets' (scale)
 
 Config: configs/grid.yaml on caps_rl/experiments/grid.py::GridConfig, key=value overrides. Every cell
 is cached: a re-run skips finished cells and resumes an interrupted one. Bad values exit with status 2
@@ -21,6 +22,7 @@ EXIT_BAD_INPUT = 2
 def main(argv: list[str]) -> None:
     from caps_rl.experiments.grid import load_grid_config, run_grid
     from caps_rl.experiments.report import write_report
+    from caps_rl.experiments.scale import HOST_PRESET, write_scale
 
     try:
         grid = load_grid_config(argv)
@@ -33,7 +35,9 @@ def main(argv: list[str]) -> None:
         except ConfigError as exc:  # a cell's continual_train config (preset, variant overrides)
             print(f"benchmark.py: config error: {exc}", file=sys.stderr)
             sys.exit(EXIT_BAD_INPUT)
-    write_report(grid.results_dir, grid.preset, grid.docs)
+    # the continual report also carries the data-scale study of the offline presets
+    appendix = write_scale(grid.results_dir, grid.docs) if grid.preset == HOST_PRESET else []
+    write_report(grid.results_dir, grid.preset, grid.docs, appendix)
     print(f"wrote {grid.docs}")
 
 

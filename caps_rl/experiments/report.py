@@ -765,9 +765,11 @@ def _dump(obj) -> str:
     return json.dumps(obj, indent=1, sort_keys=True, allow_nan=False, default=str) + "\n"
 
 
-def write_report(results_dir: str | Path, preset: str, docs: str | Path) -> dict:
-    """Write docs (markdown + PNGs beside it) and results/<preset>/summary.json; return the
-    bench220 summary."""
+def write_report(
+    results_dir: str | Path, preset: str, docs: str | Path, appendix: Sequence[str] = ()
+) -> dict:
+    """Write docs (markdown + PNGs beside it, ``appendix``'s lines at the end) and
+    results/<preset>/summary.json; return the bench220 summary."""
     cells = load_cells(results_dir, preset)
     bench = summarize(cells, "bench220")
     val = summarize(cells, "val")
@@ -911,6 +913,7 @@ def write_report(results_dir: str | Path, preset: str, docs: str | Path) -> dict
         ),
         f"![SR on val against stage II draws]({curve_png.name})",
         "",
+        *appendix,
     ]
     docs.parent.mkdir(parents=True, exist_ok=True)
     docs.write_text("\n".join(lines))

@@ -1,0 +1,239 @@
+"""The data-scale study: the offline presets of every dataset size side by side.
+
+Each ``offline_<episodes>`` preset is a grid of offline cells on the first ``<episodes>`` episodes
+of one fixed dataset (the ladder's rungs are its prefixes), every cell at its size's draw budget.
+This module reads their committed cell JSONs and writes ``results/scale/summary.json``: per size,
+the dataset's figures and each sampler's val SR, rare-family SR and paired SR difference to uniform,
+each ``[mean, lo, hi]`` over seeds and scenarios. The continual report (docs/results.md) carries the
+curve, and Tables I and II of the largest size that has bench220 cells (the paper's regime).
+Everything is a pure function of the cell files, as in ``caps_rl.experiments.report``.
+"""
+
+from __future__ import annotations
+
+import re
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+
+from caps_rl.experiments.report import (
+    LABELS,
+    SUMMARY_FILE,
+    _dump,
+    _fmt,
+    _savefig,
+    _table,
+    drawn_table,
+    load_cells,
+    summarize,
+    table1,
+    table2,
+)
+from caps_rl.sim.scenarios import RARE_FAMILIES
+
+SCALE_DIR = "scale"  # results/scale/summary.json
+SCALE_PRESET = re.compile(r"offline_(\d+)")  # a size's grid preset: offline_<episodes>
+HOST_PRESET = "bench"  # whose report (docs/results.md) carries the study
+CURVE_ROWS = ("uniform", "caps", "caps_oracle", "caps_deferred")  # the issue's curve; others listed
+SUITE = "val"  # the curve is measured on val; Tables I and II at scale on bench220
+
+
+def size_presets(results_dir: str | Path) -> dict[int, str]:
+    """``{episodes: preset}`` of the committed offline size presets, smallest first."""
+    folder = Path(results_dir)
+    found = {}
+    for p in sorted(folder.iterdir()) if folder.is_dir() else []:
+        m = SCALE_PRESET.fullmatch(p.name)
+        if m and p.is_dir():
+            found[int(m.group(1))] = p.name
+    return dict(sorted(found.items()))
+
+
+def _dataset(cells: Sequence[Mapping], preset: str) -> dict:
+    """The one dataset every cell of a size trained on (ValueError if they differ)."""
+    seen = {
+        (c["dataset"]["name"], c["dataset"]["episodes"], c["dataset"]["samples"]) for c in cells
+    }
+    if len(seen) != 1:
+        raise ValueError(f"results/{preset}: cells of several datasets: {sorted(seen)}")
+    d = cells[0]["dataset"]
+    return {
+        "name": d["name"],
+        "episodes": d["episodes"],
+        "samples": d["samples"],
+        "rare_episodes": dict(d["rare_episodes"]),
+    }
+
+
+def _draws(cells: Sequence[Mapping], preset: str) -> int:
+    """The stage II draws of every cell of a size (the size's budget; ValueError if they differ)."""
+    draws = {c["config"]["stage2"]["steps"] * c["config"]["stage2"]["batch_size"] for c in cells}
+    if len(draws) != 1:
+        raise ValueError(f"results/{preset}: cells of several draw budgets: {sorted(draws)}")
+    return draws.pop()
+
+
+def scale_summary(results_dir: str | Path) -> dict:
+    """``{"suite", "ci", "sizes": {"<episodes>": {"preset", "samples", "rare_episodes", "draws",
+    "samplers": {name: {"seeds", "sr", "rare_sr", "sr_vs_uniform"}}}}}`` on val."""
+    sizes: dict[str, dict] = {}
+    ci = None
+    for episodes, preset in size_presets(results_dir).items():
+        cells = [c for c in load_cells(results_dir, preset) if SUITE in c.get("evals", {})]
+        if not cells:
+            continue
+        s = summarize(cells, SUITE)
+        ci = s["ci"]
+        d = _dataset(cells, preset)
+        sizes[str(episodes)] = {
+            "preset": preset,
+            "dataset": d["name"],
+            "samples": d["samples"],
+            "rare_episodes": d["rare_episodes"],
+            "draws": _draws(cells, preset),
+            "samplers": {
+                name: {k: e.get(k) for k in ("seeds", "sr", "rare_sr", "sr_vs_uniform")}
+                for name, e in s["samplers"].items()
+            },
+        }
+    return {"suite": SUITE, "ci": ci, "sizes": sizes}
+
+
+def _order(names: set[str]) -> list[str]:
+    return [v for v in CURVE_ROWS if v in names] + sorted(names - set(CURVE_ROWS))
+
+
+def scale_table(summary: Mapping) -> str:
+    """One row per sampler and figure (SR, rare SR, SR - uniform), one column per size."""
+    sizes = summary["sizes"]
+    head = ["sampler", "figure"] + [
+        f"{int(e):,} ep. / {s['samples']:,} samples / {s['draws']:,} draws"
+        for e, s in sizes.items()
+    ]
+    rare = [
+        "rare episodes: " + " / ".join(f.replace("_", " ") for f in RARE_FAMILIES),
+        "",
+        *(
+            " / ".join(str(s["rare_episodes"].get(f, 0)) for f in RARE_FAMILIES)
+            for s in sizes.values()
+        ),
+    ]
+    rows = [rare]
+    names = {n for s in sizes.values() for n in s["samplers"]}
+    for name in _order(names):
+        for key, words in (
+            ("sr", "SR %"),
+            ("rare_sr", "rare SR %"),
+            ("sr_vs_uniform", "SR - uniform"),
+        ):
+            if key == "sr_vs_uniform" and name == "uniform":
+                continue
+            cols = []
+            for s in sizes.values():
+                e = s["samplers"].get(name)
+                cols.append("–" if e is None else f"{_fmt(e.get(key))} ({len(e['seeds'])})")
+            rows.append([LABELS.get(name, name), words, *cols])
+    return _table(head, rows)
+
+
+def plot_scale(summary: Mapping, path: Path) -> None:
+    """Val SR and rare-family SR against dataset samples (log axis), with their CIs."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    sizes = summary["sizes"]
+    fig, axes = plt.subplots(1, 2, figsize=(10, 4), sharey=True)
+    names = {n for s in sizes.values() for n in s["samplers"]}
+    for ax, key, title in zip(
+        axes, ("sr", "rare_sr"), ("all of val", "rare families"), strict=True
+    ):
+        for name in [n for n in _order(names) if n in CURVE_ROWS]:
+            pts = [
+                (s["samples"], s["samplers"][name][key])
+                for s in sizes.values()
+                if name in s["samplers"] and s["samplers"][name].get(key)
+            ]
+            if not pts:
+                continue
+            xs = [p[0] for p in pts]
+            (line,) = ax.plot(xs, [p[1][0] for p in pts], marker="o", label=LABELS.get(name, name))
+            ax.fill_between(
+                xs,
+                [p[1][1] for p in pts],
+                [p[1][2] for p in pts],
+                color=line.get_color(),
+                alpha=0.15,
+            )
+        ax.set_xscale("log")
+        ticks = [s["samples"] for s in sizes.values()]
+        ax.set_xticks(ticks, [f"{t / 1000:.0f}k" for t in ticks])
+        ax.minorticks_off()
+        ax.set_xlabel("dataset samples")
+        ax.set_title(f"SR % on val, {title}")
+        if ax.get_legend_handles_labels()[0]:
+            ax.legend(fontsize=7)
+    axes[0].set_ylabel("SR %")
+    fig.tight_layout()
+    _savefig(fig, path)
+    plt.close(fig)
+
+
+def _largest_bench(results_dir: str | Path) -> tuple[str, list[dict]] | None:
+    """The largest size whose cells were evaluated on bench220: its preset and cells."""
+    for _episodes, preset in reversed(size_presets(results_dir).items()):
+        cells = [c for c in load_cells(results_dir, preset) if "bench220" in c.get("evals", {})]
+        if cells:
+            return preset, cells
+    return None
+
+
+def write_scale(results_dir: str | Path, docs: str | Path) -> list[str]:
+    """Write results/scale/summary.json and the curve's PNG beside ``docs``; return the markdown
+    section of the host report (empty without any offline size)."""
+    summary = scale_summary(results_dir)
+    if not summary["sizes"]:
+        return []
+    out = Path(results_dir) / SCALE_DIR / SUMMARY_FILE
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(_dump(summary))
+    png = Path(docs).with_name("scale_val_sr.png")
+    plot_scale(summary, png)
+    lines = [
+        "## The paper's regime: fixed datasets of growing size (data-scale curve, val)",
+        "",
+        "Offline cells (`configs/preset/offline_<episodes>.yaml`): stage I once and stage II once "
+        "on the first n episodes of one fixed expert-driven `train_mix` dataset, every sampler of "
+        "a size at that size's stage II draws (sized by its val learning curve). Val SR, "
+        "rare-family SR and the paired SR difference to uniform, each with its CI; `(n)`: n seeds."
+        " Written to `results/scale/summary.json` with the rest of this report.",
+        "",
+        scale_table(summary),
+        "",
+        f"![val SR against dataset size]({png.name})",
+        "",
+    ]
+    for episodes, preset in size_presets(results_dir).items():
+        cells = [c for c in load_cells(results_dir, preset) if c.get("history")]
+        if cells and str(episodes) in summary["sizes"]:
+            lines += [
+                f"What stage II drew at {episodes:,} episodes (`{preset}`):",
+                "",
+                drawn_table(cells),
+                "",
+            ]
+    largest = _largest_bench(results_dir)
+    if largest is not None:
+        preset, cells = largest
+        bench = summarize(cells, "bench220")
+        lines += [
+            f"### Table I in the paper's regime: `{preset}` on bench220",
+            "",
+            table1(bench),
+            "",
+            f"### Table II in the paper's regime: `{preset}` on bench220",
+            "",
+            table2(bench),
+            "",
+        ]
+    return lines

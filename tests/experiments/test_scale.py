@@ -1,0 +1,132 @@
+"""The data-scale study (caps_rl/experiments/scale.py): the offline size presets' cells become
+results/scale/summary.json, the curve's table and plot, and Tables I and II of the largest size."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from caps_rl.experiments.report import write_report
+from caps_rl.experiments.scale import scale_summary, scale_table, size_presets, write_scale
+from caps_rl.sim.scenarios import RARE_FAMILIES
+
+FAMILIES = ("cruise", "stalled_vehicle")  # one common, one rare family
+
+
+def _cell(preset: str, variant: str, seed: int, episodes: int, wins, suites=("val",)) -> dict:
+    """An offline cell of ``episodes`` episodes: scenario i of each family succeeds iff wins[i]."""
+    rows = [
+        {
+            "family": f,
+            "seed": 100 + i,
+            "status": "ok",
+            "success": bool(w),
+            "ds": float(w),
+            "rc": 1.0,
+        }
+        for f in FAMILIES
+        for i, w in enumerate(wins)
+    ]
+    return {
+        "format": "caps-rl-cell/1",
+        "cell": {"preset": preset, "variant": variant, "seed": seed, "perception": "privileged"},
+        "dataset": {
+            "name": "train_mix_6144_s0",
+            "episodes": episodes,
+            "samples": 62 * episodes,
+            "rare_episodes": {f: episodes // 48 for f in RARE_FAMILIES},
+        },
+        "config": {"stage2": {"steps": 200, "batch_size": 64}},
+        "history": [{"round": 0, "draw_rare_share": 0.1, "draw_critical_share": 0.05}],
+        "evals": {s: {"scenarios": rows} for s in suites},
+    }
+
+
+def _write(results: Path, cell: dict) -> None:
+    folder = results / cell["cell"]["preset"]
+    folder.mkdir(parents=True, exist_ok=True)
+    name = f"{cell['cell']['variant']}_seed{cell['cell']['seed']}.json"
+    (folder / name).write_text(json.dumps(cell))
+
+
+@pytest.fixture
+def results(tmp_path) -> Path:
+    """Two sizes, 3 seeds: at 96 episodes caps ties uniform; at 384 it wins 2 more of 10 scenarios
+    per family in every seed (+20 points, paired CI above 0); only the larger one ran bench220."""
+    rng = np.random.default_rng(0)
+    out = tmp_path / "results"
+    for seed in range(3):
+        base = rng.random(10) < 0.5
+        _write(out, _cell("offline_96", "uniform", seed, 96, base))
+        _write(out, _cell("offline_96", "caps", seed, 96, base))
+        better = base.copy()
+        better[np.flatnonzero(~base)[:2]] = True
+        suites = ("val", "bench220")
+        _write(out, _cell("offline_384", "uniform", seed, 384, base, suites))
+        _write(out, _cell("offline_384", "caps", seed, 384, better, suites))
+    _write(out, _cell("offline_384_curve", "caps", 0, 384, base))  # a curve preset: not a size
+    return out
+
+
+def test_sizes_are_the_offline_size_presets_smallest_first(results):
+    assert size_presets(results) == {96: "offline_96", 384: "offline_384"}
+    assert size_presets(results / "missing") == {}
+
+
+def test_summary_has_each_size_its_dataset_and_paired_differences(results):
+    s = scale_summary(results)
+    assert s["suite"] == "val" and list(s["sizes"]) == ["96", "384"]
+    big = s["sizes"]["384"]
+    assert big["samples"] == 62 * 384 and big["draws"] == 200 * 64
+    assert big["rare_episodes"] == {f: 8 for f in RARE_FAMILIES}
+    assert set(big["samplers"]) == {"uniform", "caps"}
+    caps = big["samplers"]["caps"]
+    assert set(caps) == {"seeds", "sr", "rare_sr", "sr_vs_uniform"}
+    assert caps["seeds"] == [0, 1, 2]
+    assert caps["sr_vs_uniform"][0] == pytest.approx(20.0) and caps["sr_vs_uniform"][1] > 0
+    assert caps["rare_sr"][0] - big["samplers"]["uniform"]["rare_sr"][0] == pytest.approx(20.0)
+    assert s["sizes"]["96"]["samplers"]["caps"]["sr_vs_uniform"] == [0.0, 0.0, 0.0]
+    assert big["samplers"]["uniform"]["sr_vs_uniform"] is None  # the baseline has none
+    table = scale_table(s)
+    assert "| CAPS | SR - uniform | 0.0 [0.0, 0.0] (3) | 20.0 [" in table
+    assert (
+        "| rare episodes: stalled vehicle / accident / hard brake / cut in / aggressive merge |  | 2 / 2 / 2 / 2 / 2 | 8 / 8 / 8 / 8 / 8 |"
+        in table
+    )
+
+
+def test_a_size_of_two_datasets_or_budgets_is_refused(results):
+    cell = _cell("offline_96", "per", 0, 96, [1, 0])
+    cell["dataset"]["samples"] += 1
+    _write(results, cell)
+    with pytest.raises(ValueError, match="offline_96: cells of several datasets"):
+        scale_summary(results)
+    cell["dataset"]["samples"] -= 1
+    cell["config"]["stage2"]["steps"] = 400
+    _write(results, cell)
+    with pytest.raises(ValueError, match="offline_96: cells of several draw budgets"):
+        scale_summary(results)
+
+
+def test_host_report_carries_the_curve_and_tables_at_the_largest_bench_size(results, tmp_path):
+    docs = tmp_path / "docs" / "results.md"
+    appendix = write_scale(results, docs)
+    write_report(results, "bench", docs, appendix)
+    text = docs.read_text()
+    assert "## The paper's regime: fixed datasets of growing size" in text
+    assert "### Table I in the paper's regime: `offline_384` on bench220" in text
+    assert "### Table II in the paper's regime: `offline_384` on bench220" in text
+    assert "What stage II drew at 384 episodes (`offline_384`)" in text
+    assert (docs.parent / "scale_val_sr.png").stat().st_size > 0
+    on_disk = json.loads((results / "scale" / "summary.json").read_text())
+    assert on_disk == json.loads(json.dumps(scale_summary(results)))
+    # the same cells give the same files, byte for byte
+    before = {
+        p: p.read_bytes() for p in [*docs.parent.iterdir(), results / "scale" / "summary.json"]
+    }
+    write_report(results, "bench", docs, write_scale(results, docs))
+    assert {p: p.read_bytes() for p in before} == before
+    assert write_scale(tmp_path / "none", docs) == []  # no offline size: no section
