@@ -38,7 +38,7 @@ from caps_rl.checkpoint import write_json_atomic
 from caps_rl.config import SAMPLERS, ConfigError, as_dict, to_config, validate
 from caps_rl.config import register as register_train
 from caps_rl.eval.closed_loop import eval_specs, evaluate_suite
-from caps_rl.experiments.offline_cell import train_offline_cell
+from caps_rl.experiments.offline_cell import CELL_CONFIG, train_offline_cell
 from caps_rl.run.state import REPO_ROOT, portable_path
 from caps_rl.sim.perception import PERCEPTIONS, perception_kwargs
 from caps_rl.train.trainer import ContinualTrainer
@@ -325,7 +325,10 @@ def run_cell(grid: GridConfig, variant: str, seed: int, print_fn=print) -> dict:
                     f"{list(grid.final_suites)} lacks val, the suite of the learning curve that "
                     "offline.snapshots asks for (its last point is the final planner on val)",
                 )
-            summary = train_offline_cell(cfg, print_fn=print_fn)
+            # the other offline cells of this runs folder: a finished stage I of the same fit is
+            # copied, not refitted (caps_rl/experiments/offline_cell.py)
+            others = sorted(p.parent for p in Path(grid.runs_dir).glob(f"*/*/{CELL_CONFIG}"))
+            summary = train_offline_cell(cfg, print_fn=print_fn, stage1_from=others)
             planner = summary["planner"]
             record["dataset"] = summary["dataset"]
             if summary["snapshots"]:

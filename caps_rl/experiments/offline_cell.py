@@ -15,6 +15,13 @@ by ``scripts/collect.py`` (caps_rl.data.dataset), then, with the variant's sampl
    an n-step cell trains, draw for draw (for the plain samplers; a deferred cell's switch point
    moves with its length).
 
+A cell whose stage I another cell has already fitted (``stage1_from``: the grid passes the other
+offline cells of its runs folder) copies that fit instead of fitting it again, when the two configs
+differ only in keys stage I never reads (``STAGE1_FREE_KEYS``: the stage II budget, its curve and
+deferral, where the cell lives). Stage I is seeded by the cell's seed alone, so the copy is the fit
+it would have made, bit for bit on one machine: caps, caps_deferred and the caps learning curve of
+one seed and size share one stage I.
+
 Crash-safe by phase: stage I's model and cluster ids, then the planner, are written atomically
 into the run dir as each phase ends, with the config they belong to; a re-run of the same cell
 skips the finished phases (the phases are seeded from the cell's seed alone, so a re-run redoes
@@ -27,6 +34,7 @@ import json
 import os
 import shutil
 import time
+from collections.abc import Iterable
 from dataclasses import asdict, replace
 from pathlib import Path
 from typing import Any
@@ -50,6 +58,15 @@ from caps_rl.train.stage2 import run_stage2
 
 DATA_ENV = "CAPS_RL_DATA"  # where named datasets live (default: <repo>/data)
 CELL_CONFIG = "offline_cell.json"
+STAGE1_FILE, IDS_FILE = "stage1.pt", "cluster_ids.pt"
+# the config keys a stage I fit never reads: two cells that differ only here fit the same stage I
+STAGE1_FREE_KEYS = (
+    ("run_dir",),
+    ("progress",),
+    ("stage2", "steps"),
+    ("offline", "uniform_first"),
+    ("offline", "snapshots"),
+)
 
 
 def datasets_dir() -> Path:
@@ -89,9 +106,41 @@ def _write_atomic(path: Path, obj: Any) -> None:
         save_checkpoint(path, obj)
 
 
-def train_offline_cell(cfg: TrainConfig, print_fn=print) -> dict:
+def stage1_key(config: dict) -> dict:
+    """A cell's config (``offline_cell.json``'s form) less ``STAGE1_FREE_KEYS``."""
+    key = json.loads(json.dumps(config, default=str))
+    for path in STAGE1_FREE_KEYS:
+        node = key
+        for k in path[:-1]:
+            node = node.get(k, {})
+        node.pop(path[-1], None)
+    return key
+
+
+def find_stage1(config: dict, candidates: Iterable[Path], samples: int) -> Path | None:
+    """The run dir of another cell whose finished stage I this cell's config would fit: the same
+    ``stage1_key`` and cluster ids for ``samples`` samples (the first such, in the given order)."""
+    mine = stage1_key(config)
+    for other in candidates:
+        other = Path(other)
+        saved = other / CELL_CONFIG
+        if not (
+            (other / STAGE1_FILE).is_file() and (other / IDS_FILE).is_file() and saved.is_file()
+        ):
+            continue
+        try:
+            same = stage1_key(json.loads(saved.read_text())) == mine
+        except (OSError, ValueError):  # a half-written or foreign file: not a donor
+            continue
+        if same and len(torch.load(other / IDS_FILE, weights_only=True)) == samples:
+            return other
+    return None
+
+
+def train_offline_cell(cfg: TrainConfig, print_fn=print, stage1_from: Iterable[Path] = ()) -> dict:
     """Train one offline cell into ``cfg.run_dir``; returns ``{"history": [record], "planner":
-    path, "dataset": {...}}`` (one record: the phases' figures, as a trainer round's)."""
+    path, "dataset": {...}}`` (one record: the phases' figures, as a trainer round's).
+    ``stage1_from``: run dirs of other cells whose stage I this one may copy (``find_stage1``)."""
     path = check_dataset(cfg)
     run_dir = Path(cfg.run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
@@ -127,7 +176,15 @@ def train_offline_cell(cfg: TrainConfig, print_fn=print) -> dict:
         m = cfg.model
         torch.manual_seed(cfg.seed)
         tick = time.perf_counter()
-        s1_file, ids_file = run_dir / "stage1.pt", run_dir / "cluster_ids.pt"
+        s1_file, ids_file = run_dir / STAGE1_FILE, run_dir / IDS_FILE
+        if strategy.needs_stage1 and not (s1_file.is_file() and ids_file.is_file()):
+            others = [d for d in stage1_from if Path(d).resolve() != run_dir.resolve()]
+            donor = find_stage1(mine, others, len(rb))
+            if donor is not None:  # the same fit, made by another cell: copied, not refitted
+                for name in (STAGE1_FILE, IDS_FILE):
+                    save_checkpoint(run_dir / name, torch.load(donor / name, weights_only=True))
+                rec["stage1_from"] = f"{donor.parent.name}/{donor.name}"
+                print_fn(f"[offline] stage I of the same fit copied from {donor}")
         if strategy.needs_stage1:
             if s1_file.is_file() and ids_file.is_file():
                 model = load_stage1(s1_file)
@@ -270,6 +327,8 @@ __all__ = [
     "check_dataset",
     "dataset_path",
     "datasets_dir",
+    "find_stage1",
     "snapshot_name",
+    "stage1_key",
     "train_offline_cell",
 ]

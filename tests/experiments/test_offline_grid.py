@@ -135,6 +135,63 @@ def test_snapshot_after_n_steps_is_the_n_step_cell(tmp_path, dataset):
     assert any(not torch.equal(later[k], snap[k]) for k in snap)  # the steps after it still train
 
 
+def test_a_cell_copies_the_same_stage1_fit_from_another_and_equals_its_own(tmp_path, dataset):
+    """caps_deferred and a longer caps cell of one seed fit the stage I the caps cell fitted: given
+    that cell, each copies its fit instead of fitting again, and trains the planner its own fit
+    gives, weight for weight. Another seed or stage I budget, or a cell without ids for this
+    dataset, is not a donor."""
+    from caps_rl.experiments.offline_cell import find_stage1, stage1_key, train_offline_cell
+
+    def cell(name: str, *overrides: str, donors=()) -> dict:
+        cfg = compose_train_config(
+            [
+                "preset=offline_smoke",
+                f"offline.dataset={dataset}",
+                "sampler.name=caps",
+                f"run_dir={tmp_path / name}",
+                *overrides,
+            ]
+        )
+        return train_offline_cell(cfg, print_fn=lambda *_: None, stage1_from=donors)
+
+    base = cell("caps")
+    donors = [tmp_path / "caps", tmp_path / "missing"]
+    for name, overrides in {
+        "deferred": ("offline.uniform_first=0.5",),
+        "longer": ("stage2.steps=6", "offline.snapshots=[4]"),
+    }.items():
+        copied = cell(name, *overrides, donors=donors)
+        own = cell(f"{name}_own", *overrides)
+        assert copied["history"][0]["stage1_from"] == f"{tmp_path.name}/caps"
+        assert "stage1_from" not in own["history"][0]
+        for f in ("stage1.pt", "cluster_ids.pt"):
+            a = torch.load(tmp_path / name / f, weights_only=True)
+            b = torch.load(tmp_path / f"{name}_own" / f, weights_only=True)
+            assert torch.equal(a, b) if f == "cluster_ids.pt" else _same(a, b), (name, f)
+        mine, theirs = _weights(copied["planner"]), _weights(own["planner"])
+        assert all(torch.equal(mine[k], theirs[k]) for k in mine), name
+    assert "stage1_from" not in base["history"][0]
+    # not donors: another seed, another stage I budget; and a cell whose ids count differs
+    other = cell("seed1", "seed=1", donors=donors)
+    more = cell("stage1_4", "stage1.steps=4", donors=donors)
+    assert "stage1_from" not in other["history"][0] and "stage1_from" not in more["history"][0]
+    cfg = json.loads((tmp_path / "caps" / "offline_cell.json").read_text())
+    assert find_stage1(cfg, [tmp_path / "caps"], samples=1) is None
+    assert find_stage1(cfg, [tmp_path / "deferred"], samples=base["dataset"]["samples"]) == (
+        tmp_path / "deferred"
+    )
+    assert "steps" not in stage1_key(cfg)["stage2"] and "steps" in stage1_key(cfg)["stage1"]
+
+
+def _same(a, b) -> bool:
+    """Two nested checkpoints (dicts of tensors and plain values) equal, tensor for tensor."""
+    if isinstance(a, torch.Tensor):
+        return isinstance(b, torch.Tensor) and torch.equal(a, b)
+    if isinstance(a, dict):
+        return isinstance(b, dict) and a.keys() == b.keys() and all(_same(a[k], b[k]) for k in a)
+    return a == b
+
+
 def test_offline_learning_curve_cell(tmp_path, dataset):
     """A cell with snapshots evaluates each on val into its JSON's ``curve``; the report tabulates
     the curve with CIs beside the final planner's point; without val among the final suites the
