@@ -35,6 +35,11 @@ SCALE_PRESET = re.compile(r"offline_(\d+)")  # a size's grid preset: offline_<ep
 HOST_PRESET = "bench"  # whose report (docs/results.md) carries the study
 CURVE_ROWS = ("uniform", "caps", "caps_oracle", "caps_deferred")  # the curve; others listed
 SUITE = "val"  # the curve is measured on val; Tables I and II at scale on bench220
+NAMES = {
+    **LABELS,
+    "caps_oracle": "CAPS, oracle clusters (family x critical)",
+    "caps_deferred": "CAPS, deferred (uniform first half)",
+}
 
 
 def size_presets(results_dir: str | Path) -> dict[int, str]:
@@ -131,7 +136,7 @@ def scale_table(summary: Mapping) -> str:
             for s in sizes.values():
                 e = s["samplers"].get(name)
                 cols.append("–" if e is None else f"{_fmt(e.get(key))} ({len(e['seeds'])})")
-            rows.append([LABELS.get(name, name), words, *cols])
+            rows.append([NAMES.get(name, name), words, *cols])
     return _table(head, rows)
 
 
@@ -157,7 +162,7 @@ def plot_scale(summary: Mapping, path: Path) -> None:
             if not pts:
                 continue
             xs = [p[0] for p in pts]
-            (line,) = ax.plot(xs, [p[1][0] for p in pts], marker="o", label=LABELS.get(name, name))
+            (line,) = ax.plot(xs, [p[1][0] for p in pts], marker="o", label=NAMES.get(name, name))
             ax.fill_between(
                 xs,
                 [p[1][1] for p in pts],
