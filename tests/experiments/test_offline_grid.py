@@ -171,15 +171,13 @@ def test_a_cell_copies_the_same_stage1_fit_from_another_and_equals_its_own(tmp_p
         mine, theirs = _weights(copied["planner"]), _weights(own["planner"])
         assert all(torch.equal(mine[k], theirs[k]) for k in mine), name
     assert "stage1_from" not in base["history"][0]
-    # not donors: another seed, another stage I budget; and a cell whose ids count differs
-    other = cell("seed1", "seed=1", donors=donors)
-    more = cell("stage1_4", "stage1.steps=4", donors=donors)
-    assert "stage1_from" not in other["history"][0] and "stage1_from" not in more["history"][0]
+    # not donors: another seed, another stage I budget, a cell whose ids count differs
     cfg = json.loads((tmp_path / "caps" / "offline_cell.json").read_text())
-    assert find_stage1(cfg, [tmp_path / "caps"], samples=1) is None
-    assert find_stage1(cfg, [tmp_path / "deferred"], samples=base["dataset"]["samples"]) == (
-        tmp_path / "deferred"
-    )
+    samples = base["dataset"]["samples"]
+    assert find_stage1(cfg, donors, samples) == tmp_path / "caps"
+    assert find_stage1({**cfg, "seed": 1}, donors, samples) is None
+    assert find_stage1({**cfg, "stage1": {**cfg["stage1"], "steps": 4}}, donors, samples) is None
+    assert find_stage1(cfg, donors, samples=1) is None
     assert "steps" not in stage1_key(cfg)["stage2"] and "steps" in stage1_key(cfg)["stage1"]
 
 
