@@ -22,7 +22,6 @@ from caps_rl.experiments.report import (
     _fmt,
     _savefig,
     _table,
-    drawn_table,
     load_cells,
     summarize,
     table1,
@@ -184,6 +183,38 @@ def plot_scale(summary: Mapping, path: Path) -> None:
     plt.close(fig)
 
 
+DRAWN_COLUMNS = (  # (history[0] key or clusters key, header)
+    ("draw_rare_share", "rare-family share of draws"),
+    ("draw_critical_share", "critical share of draws"),
+    ("clusters/codes_used", "clusters used"),
+    ("clusters/buffer_perplexity", "cluster perplexity"),
+    ("clusters/alpha_0.5/rare_lift", "rare lift at alpha 0.5"),
+    ("clusters/alpha_0.5/critical_lift", "critical lift at alpha 0.5"),
+)
+
+
+def drawn_at_size(cells: Sequence[Mapping]) -> str:
+    """Per sampler of one size (mean over seeds): what stage II drew, and what its clusters offer
+    (the lift: the share of rare-family or critical samples CAPS at alpha 0.5 would draw over
+    clusters, divided by the dataset's own share; 1 = no leverage)."""
+    groups: dict[str, list[Mapping]] = {}
+    for c in cells:
+        if c.get("history"):
+            groups.setdefault(c["cell"]["variant"], []).append(c["history"][0])
+
+    def mean(key: str, recs) -> str:
+        head, _, rest = key.partition("/")
+        vals = [(r.get(head) or {}).get(rest) if rest else r.get(head) for r in recs]
+        vals = [v for v in vals if v is not None]
+        return "–" if not vals else f"{float(sum(vals) / len(vals)):.3g}"
+
+    rows = [
+        [NAMES.get(v, v), *(mean(k, recs) for k, _ in DRAWN_COLUMNS)]
+        for v, recs in sorted(groups.items(), key=lambda kv: _order({*groups}).index(kv[0]))
+    ]
+    return _table(["sampler", *(h for _, h in DRAWN_COLUMNS)], rows)
+
+
 def _largest_bench(results_dir: str | Path) -> tuple[str, list[dict]] | None:
     """The largest size whose cells were evaluated on bench220: its preset and cells."""
     for _episodes, preset in reversed(size_presets(results_dir).items()):
@@ -224,7 +255,7 @@ def write_scale(results_dir: str | Path, docs: str | Path) -> list[str]:
             lines += [
                 f"What stage II drew at {episodes:,} episodes (`{preset}`):",
                 "",
-                drawn_table(cells),
+                drawn_at_size(cells),
                 "",
             ]
     largest = _largest_bench(results_dir)

@@ -66,7 +66,9 @@ def results(tmp_path) -> Path:
         better[np.flatnonzero(~base)[:2]] = True
         suites = ("val", "bench220")
         _write(out, _cell("offline_384", "uniform", seed, 384, base, suites))
-        _write(out, _cell("offline_384", "caps", seed, 384, better, suites))
+        caps = _cell("offline_384", "caps", seed, 384, better, suites)
+        caps["history"][0]["clusters"] = {"codes_used": 8 + seed, "alpha_0.5/rare_lift": 2.0}
+        _write(out, caps)
     _write(out, _cell("offline_384_curve", "caps", 0, 384, base))  # a curve preset: not a size
     return out
 
@@ -120,6 +122,7 @@ def test_host_report_carries_the_curve_and_tables_at_the_largest_bench_size(resu
     assert "### Table I in the paper's regime: `offline_384` on bench220" in text
     assert "### Table II in the paper's regime: `offline_384` on bench220" in text
     assert "What stage II drew at 384 episodes (`offline_384`)" in text
+    assert "| CAPS | 0.1 | 0.05 | 9 | – | 2 | – |" in text  # clusters: mean over seeds
     assert (docs.parent / "scale_val_sr.png").stat().st_size > 0
     on_disk = json.loads((results / "scale" / "summary.json").read_text())
     assert on_disk == json.loads(json.dumps(scale_summary(results)))
