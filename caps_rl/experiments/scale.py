@@ -18,8 +18,10 @@ from pathlib import Path
 from caps_rl.experiments.report import (
     LABELS,
     SUMMARY_FILE,
+    _ci,
     _dump,
     _fmt,
+    _paired,
     _savefig,
     _table,
     load_cells,
@@ -32,7 +34,8 @@ from caps_rl.sim.scenarios import RARE_FAMILIES
 SCALE_DIR = "scale"  # results/scale/summary.json
 SCALE_PRESET = re.compile(r"offline_(\d+)")  # a size's grid preset: offline_<episodes>
 HOST_PRESET = "bench"  # whose report (docs/results.md) carries the study
-CURVE_ROWS = ("uniform", "caps", "caps_oracle", "caps_deferred")  # the issue's curve; others listed
+CURVE_ROWS = ("uniform", "caps", "caps_oracle", "caps_deferred")  # plotted; others only tabulated
+DAGGER_ROWS = ("uniform", "caps")  # DAgger against behaviour cloning: these samplers
 SUITE = "val"  # the curve is measured on val; Tables I and II at scale on bench220
 NAMES = {
     **LABELS,
@@ -99,7 +102,105 @@ def scale_summary(results_dir: str | Path) -> dict:
                 for name, e in s["samplers"].items()
             },
         }
-    return {"suite": SUITE, "ci": ci, "sizes": sizes}
+    return {"suite": SUITE, "ci": ci, "sizes": sizes, "dagger": dagger_summary(results_dir)}
+
+
+def _episodes_collected(cell: Mapping) -> int | None:
+    """The episodes a continual cell collected (rounds x episodes per round); None offline."""
+    cfg = cell.get("config") or {}
+    if cell.get("dataset") or "rounds" not in cfg:
+        return None
+    return int(cfg["rounds"]) * int(cfg["collect"]["episodes_per_round"])
+
+
+def dagger_summary(results_dir: str | Path) -> dict:
+    """DAgger against behaviour cloning at equal labels: every continual preset whose cells
+    collected as many episodes (every visited state expert-labelled) as an offline size holds,
+    beside that size. ``{"<episodes>": {"continual": preset, "offline": preset,
+    "samplers": {name: {"seeds", "dagger_samples", "bc_samples", "dagger_sr", "bc_sr",
+    "dagger_vs_bc"}}}}`` on val; ``dagger_vs_bc`` paired by seed and scenario."""
+    sizes = size_presets(results_dir)
+    out: dict[str, dict] = {}
+    folder = Path(results_dir)
+    for preset_dir in sorted(p for p in folder.iterdir() if p.is_dir()) if folder.is_dir() else []:
+        if SCALE_PRESET.fullmatch(preset_dir.name):
+            continue
+        cells = [
+            c
+            for c in load_cells(results_dir, preset_dir.name)
+            if isinstance(c.get("cell"), dict)  # cell JSONs only (not composition or designs)
+            and SUITE in c.get("evals", {})
+            and c["cell"].get("perception", "privileged") == "privileged"
+            and c["cell"]["variant"] in DAGGER_ROWS
+        ]
+        for episodes in sorted({e for c in cells if (e := _episodes_collected(c))}):
+            if episodes not in sizes:
+                continue
+            offline = [
+                c
+                for c in load_cells(results_dir, sizes[episodes])
+                if SUITE in c.get("evals", {}) and c["cell"]["variant"] in DAGGER_ROWS
+            ]
+            rows = {}
+            for name in DAGGER_ROWS:
+                bc = [c for c in offline if c["cell"]["variant"] == name]
+                seeds = {c["cell"]["seed"] for c in bc}
+                dagger = [
+                    c
+                    for c in cells
+                    if c["cell"]["variant"] == name
+                    and _episodes_collected(c) == episodes
+                    and c["cell"]["seed"] in seeds
+                ]
+                if not bc or not dagger:
+                    continue
+                dagger.sort(key=lambda c: c["cell"]["seed"])
+                bc = sorted(
+                    (c for c in bc if c["cell"]["seed"] in {d["cell"]["seed"] for d in dagger}),
+                    key=lambda c: c["cell"]["seed"],
+                )
+                rows[name] = {
+                    "seeds": [c["cell"]["seed"] for c in dagger],
+                    "dagger_samples": round(
+                        sum(c["history"][-1]["buffer"] for c in dagger) / len(dagger)
+                    ),
+                    "bc_samples": bc[0]["dataset"]["samples"],
+                    "dagger_sr": _ci(dagger, SUITE, "sr"),
+                    "bc_sr": _ci(bc, SUITE, "sr"),
+                    "dagger_vs_bc": _paired(dagger, bc, SUITE, "sr"),
+                }
+            if rows:
+                out[str(episodes)] = {
+                    "continual": preset_dir.name,
+                    "offline": sizes[episodes],
+                    "samplers": rows,
+                }
+    return out
+
+
+def dagger_table(dagger: Mapping) -> str:
+    """One row per (size, sampler): the continual and the offline cell's labels and val SR."""
+    head = [
+        "episodes",
+        "sampler",
+        "seeds",
+        "DAgger (continual): samples / SR %",
+        "BC (offline): samples / SR %",
+        "DAgger - BC, paired",
+    ]
+    rows = [
+        [
+            f"{int(e):,}",
+            NAMES.get(name, name),
+            str(len(r["seeds"])),
+            f"`{d['continual']}`: {r['dagger_samples']:,} / {_fmt(r['dagger_sr'])}",
+            f"`{d['offline']}`: {r['bc_samples']:,} / {_fmt(r['bc_sr'])}",
+            _fmt(r["dagger_vs_bc"]),
+        ]
+        for e, d in dagger.items()
+        for name, r in d["samplers"].items()
+    ]
+    return _table(head, rows)
 
 
 def _order(names: set[str]) -> list[str]:
@@ -258,6 +359,18 @@ def write_scale(results_dir: str | Path, docs: str | Path) -> list[str]:
                 drawn_at_size(cells),
                 "",
             ]
+    if summary["dagger"]:
+        lines += [
+            "### DAgger against behaviour cloning at equal labels (val)",
+            "",
+            "A continual preset's cells (the learner drives, mixed with the expert, and every "
+            "visited state is expert-labelled) beside the offline size that holds as many "
+            "expert-driven episodes; each at its own sized stage II budget, the same seeds, "
+            "paired by seed and scenario.",
+            "",
+            dagger_table(summary["dagger"]),
+            "",
+        ]
     largest = _largest_bench(results_dir)
     if largest is not None:
         preset, cells = largest

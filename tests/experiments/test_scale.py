@@ -10,7 +10,13 @@ import numpy as np
 import pytest
 
 from caps_rl.experiments.report import write_report
-from caps_rl.experiments.scale import scale_summary, scale_table, size_presets, write_scale
+from caps_rl.experiments.scale import (
+    dagger_table,
+    scale_summary,
+    scale_table,
+    size_presets,
+    write_scale,
+)
 from caps_rl.sim.scenarios import RARE_FAMILIES
 
 FAMILIES = ("cruise", "stalled_vehicle")  # one common, one rare family
@@ -71,6 +77,38 @@ def results(tmp_path) -> Path:
         _write(out, caps)
     _write(out, _cell("offline_384_curve", "caps", 0, 384, base))  # a curve preset: not a size
     return out
+
+
+def _continual(variant: str, seed: int, rounds: int, per_round: int, wins) -> dict:
+    """A continual cell of the `bench` preset: rounds x per_round episodes collected."""
+    cell = _cell("bench", variant, seed, 0, wins)
+    del cell["dataset"]
+    cell["config"] = {"rounds": rounds, "collect": {"episodes_per_round": per_round}}
+    cell["history"] = [{"round": r, "buffer": 1000 * (r + 1) + seed} for r in range(rounds)]
+    return cell
+
+
+def test_dagger_rows_pair_a_continual_preset_with_the_offline_size_of_as_many_episodes(results):
+    """bench's cells of 2 x 48 = 96 episodes sit beside offline_96 (seeds both have, paired);
+    a continual cell of another episode count or a seed the offline size lacks is left out."""
+    rng = np.random.default_rng(1)
+    for seed in range(3):
+        _write(results, _continual("uniform", seed, 2, 48, [True] * 10))  # 10 of 10 succeed
+    _write(results, _continual("uniform", 7, 2, 48, [False] * 10))  # no BC cell of seed 7
+    _write(results, _continual("caps", 0, 3, 48, rng.random(10) < 0.5))  # 144 episodes: no size
+    (results / "sizing").mkdir()
+    (results / "sizing" / "val_curve_seed0.json").write_text('{"runs": {}}')  # not a cell
+    dagger = scale_summary(results)["dagger"]
+    assert list(dagger) == ["96"] and dagger["96"]["continual"] == "bench"
+    row = dagger["96"]["samplers"]["uniform"]
+    assert dagger["96"]["offline"] == "offline_96" and set(dagger["96"]["samplers"]) == {"uniform"}
+    assert row["seeds"] == [0, 1, 2] and row["dagger_samples"] == 2001
+    assert row["bc_samples"] == 62 * 96 and row["dagger_sr"][0] == 100.0
+    bc = scale_summary(results)["sizes"]["96"]["samplers"]["uniform"]["sr"][0]
+    assert row["dagger_vs_bc"][0] == pytest.approx(100.0 - bc)
+    assert "| 96 | Uniform (no clustering) | 3 | `bench`: 2,001 / 100.0 [100.0, 100.0] |" in (
+        dagger_table(dagger)
+    )
 
 
 def test_sizes_are_the_offline_size_presets_smallest_first(results):
