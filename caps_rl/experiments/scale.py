@@ -79,13 +79,20 @@ def _draws(cells: Sequence[Mapping], preset: str) -> int:
     return draws.pop()
 
 
-def scale_summary(results_dir: str | Path) -> dict:
+def size_cells(results_dir: str | Path) -> dict[int, tuple[str, list[dict]]]:
+    """``{episodes: (preset, its cells)}`` of every offline size, each read once."""
+    return {e: (p, load_cells(results_dir, p)) for e, p in size_presets(results_dir).items()}
+
+
+def scale_summary(results_dir: str | Path, loaded: Mapping | None = None) -> dict:
     """``{"suite", "ci", "sizes": {"<episodes>": {"preset", "samples", "rare_episodes", "draws",
-    "samplers": {name: {"seeds", "sr", "rare_sr", "sr_vs_uniform"}}}}}`` on val."""
+    "samplers": {name: {"seeds", "sr", "rare_sr", "sr_vs_uniform"}}}}, "dagger": ...}`` on val;
+    ``loaded``: ``size_cells(results_dir)`` if already read."""
+    loaded = size_cells(results_dir) if loaded is None else loaded
     sizes: dict[str, dict] = {}
     ci = None
-    for episodes, preset in size_presets(results_dir).items():
-        cells = [c for c in load_cells(results_dir, preset) if SUITE in c.get("evals", {})]
+    for episodes, (preset, all_cells) in loaded.items():
+        cells = [c for c in all_cells if SUITE in c.get("evals", {})]
         if not cells:
             continue
         s = summarize(cells, SUITE)
@@ -102,7 +109,7 @@ def scale_summary(results_dir: str | Path) -> dict:
                 for name, e in s["samplers"].items()
             },
         }
-    return {"suite": SUITE, "ci": ci, "sizes": sizes, "dagger": dagger_summary(results_dir)}
+    return {"suite": SUITE, "ci": ci, "sizes": sizes, "dagger": dagger_summary(results_dir, loaded)}
 
 
 def _episodes_collected(cell: Mapping) -> int | None:
@@ -113,13 +120,13 @@ def _episodes_collected(cell: Mapping) -> int | None:
     return int(cfg["rounds"]) * int(cfg["collect"]["episodes_per_round"])
 
 
-def dagger_summary(results_dir: str | Path) -> dict:
+def dagger_summary(results_dir: str | Path, loaded: Mapping | None = None) -> dict:
     """DAgger against behaviour cloning at equal labels: every continual preset whose cells
     collected as many episodes (every visited state expert-labelled) as an offline size holds,
     beside that size. ``{"<episodes>": {"continual": preset, "offline": preset,
     "samplers": {name: {"seeds", "dagger_samples", "bc_samples", "dagger_sr", "bc_sr",
     "dagger_vs_bc"}}}}`` on val; ``dagger_vs_bc`` paired by seed and scenario."""
-    sizes = size_presets(results_dir)
+    loaded = size_cells(results_dir) if loaded is None else loaded
     out: dict[str, dict] = {}
     folder = Path(results_dir)
     for preset_dir in sorted(p for p in folder.iterdir() if p.is_dir()) if folder.is_dir() else []:
@@ -134,31 +141,25 @@ def dagger_summary(results_dir: str | Path) -> dict:
             and c["cell"]["variant"] in DAGGER_ROWS
         ]
         for episodes in sorted({e for c in cells if (e := _episodes_collected(c))}):
-            if episodes not in sizes:
+            if episodes not in loaded:
                 continue
-            offline = [
-                c
-                for c in load_cells(results_dir, sizes[episodes])
-                if SUITE in c.get("evals", {}) and c["cell"]["variant"] in DAGGER_ROWS
-            ]
+            offline_preset, offline = loaded[episodes]
             rows = {}
             for name in DAGGER_ROWS:
-                bc = [c for c in offline if c["cell"]["variant"] == name]
-                seeds = {c["cell"]["seed"] for c in bc}
-                dagger = [
-                    c
+                bc = {
+                    c["cell"]["seed"]: c
+                    for c in offline
+                    if c["cell"]["variant"] == name and SUITE in c.get("evals", {})
+                }
+                dagger = {
+                    c["cell"]["seed"]: c
                     for c in cells
-                    if c["cell"]["variant"] == name
-                    and _episodes_collected(c) == episodes
-                    and c["cell"]["seed"] in seeds
-                ]
-                if not bc or not dagger:
+                    if c["cell"]["variant"] == name and _episodes_collected(c) == episodes
+                }
+                seeds = sorted(set(bc) & set(dagger))  # paired: the seeds both have
+                if not seeds:
                     continue
-                dagger.sort(key=lambda c: c["cell"]["seed"])
-                bc = sorted(
-                    (c for c in bc if c["cell"]["seed"] in {d["cell"]["seed"] for d in dagger}),
-                    key=lambda c: c["cell"]["seed"],
-                )
+                dagger, bc = [dagger[k] for k in seeds], [bc[k] for k in seeds]
                 rows[name] = {
                     "seeds": [c["cell"]["seed"] for c in dagger],
                     "dagger_samples": round(
@@ -172,7 +173,7 @@ def dagger_summary(results_dir: str | Path) -> dict:
             if rows:
                 out[str(episodes)] = {
                     "continual": preset_dir.name,
-                    "offline": sizes[episodes],
+                    "offline": offline_preset,
                     "samplers": rows,
                 }
     return out
@@ -311,15 +312,15 @@ def drawn_at_size(cells: Sequence[Mapping]) -> str:
 
     rows = [
         [NAMES.get(v, v), *(mean(k, recs) for k, _ in DRAWN_COLUMNS)]
-        for v, recs in sorted(groups.items(), key=lambda kv: _order({*groups}).index(kv[0]))
+        for v, recs in ((v, groups[v]) for v in _order(set(groups)))
     ]
     return _table(["sampler", *(h for _, h in DRAWN_COLUMNS)], rows)
 
 
-def _largest_bench(results_dir: str | Path) -> tuple[str, list[dict]] | None:
+def _largest_bench(loaded: Mapping) -> tuple[str, list[dict]] | None:
     """The largest size whose cells were evaluated on bench220: its preset and cells."""
-    for _episodes, preset in reversed(size_presets(results_dir).items()):
-        cells = [c for c in load_cells(results_dir, preset) if "bench220" in c.get("evals", {})]
+    for preset, all_cells in reversed(loaded.values()):
+        cells = [c for c in all_cells if "bench220" in c.get("evals", {})]
         if cells:
             return preset, cells
     return None
@@ -328,7 +329,8 @@ def _largest_bench(results_dir: str | Path) -> tuple[str, list[dict]] | None:
 def write_scale(results_dir: str | Path, docs: str | Path) -> list[str]:
     """Write results/scale/summary.json and the curve's PNG beside ``docs``; return the markdown
     section of the host report (empty without any offline size)."""
-    summary = scale_summary(results_dir)
+    loaded = size_cells(results_dir)
+    summary = scale_summary(results_dir, loaded)
     if not summary["sizes"]:
         return []
     out = Path(results_dir) / SCALE_DIR / SUMMARY_FILE
@@ -350,8 +352,8 @@ def write_scale(results_dir: str | Path, docs: str | Path) -> list[str]:
         f"![val SR against dataset size]({png.name})",
         "",
     ]
-    for episodes, preset in size_presets(results_dir).items():
-        cells = [c for c in load_cells(results_dir, preset) if c.get("history")]
+    for episodes, (preset, all_cells) in loaded.items():
+        cells = [c for c in all_cells if c.get("history")]
         if cells and str(episodes) in summary["sizes"]:
             lines += [
                 f"What stage II drew at {episodes:,} episodes (`{preset}`):",
@@ -371,7 +373,7 @@ def write_scale(results_dir: str | Path, docs: str | Path) -> list[str]:
             dagger_table(summary["dagger"]),
             "",
         ]
-    largest = _largest_bench(results_dir)
+    largest = _largest_bench(loaded)
     if largest is not None:
         preset, cells = largest
         bench = summarize(cells, "bench220")
