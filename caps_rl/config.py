@@ -226,6 +226,9 @@ class OfflineConfig:
     # the learning curve: stage II steps (ascending, below stage2.steps) after which the deployed
     # planner is also saved, for the grid to evaluate on val (the last point: the final planner)
     snapshots: list[int] = field(default_factory=list)
+    # [steps] stage I's progress checkpoint in the run dir: a crash or stop mid-fit (an hour at the
+    # largest rung) redoes at most this many steps; 0: none (the fit restarts from step 0)
+    stage1_save_every: int = 1000
 
 
 @dataclass
@@ -361,6 +364,7 @@ def validate(cfg: TrainConfig) -> None:
     if off.episodes is not None:
         check_number("offline.episodes", off.episodes, 1, integer=True)
     check_number("offline.uniform_first", off.uniform_first, 0.0, 1.0)
+    check_number("offline.stage1_save_every", off.stage1_save_every, 0, integer=True)
     _snapshots(list(off.snapshots), cfg.stage2.steps)
     _choice("perception", cfg.perception, PERCEPTIONS)
     if not isinstance(cfg.noise, NoiseParams):

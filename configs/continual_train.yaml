@@ -167,6 +167,7 @@ offline:
   build: null           # the command that builds it (said when it is missing)
   uniform_first: 0.0    # deferred re-weighting: this fraction of stage II draws uniformly first
   snapshots: []         # learning curve: stage II steps after which the planner is also saved (val-evaluated)
+  stage1_save_every: 1000  # [steps] stage I's progress checkpoint (a crash redoes at most this many; 0: none)
 
 # a run writes only into run_dir: no outputs/ folder, no working-dir change
 hydra:

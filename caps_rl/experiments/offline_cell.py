@@ -25,7 +25,11 @@ one seed and size share one stage I.
 Crash-safe by phase: stage I's model and cluster ids, then the planner, are written atomically
 into the run dir as each phase ends, with the config they belong to; a re-run of the same cell
 skips the finished phases (the phases are seeded from the cell's seed alone, so a re-run redoes
-an interrupted phase bit for bit on one machine). Another config in the same run dir is refused.
+an interrupted phase bit for bit on one machine). Stage I, up to an hour at the largest rung, also
+leaves a progress checkpoint every ``offline.stage1_save_every`` steps (``stage1_progress.pt``:
+model, optimiser, generators, running statistics); a re-run continues the fit from it and ends
+where the uninterrupted fit ends, bit for bit on one machine. Another config in the same run dir
+is refused.
 """
 
 from __future__ import annotations
@@ -59,10 +63,14 @@ from caps_rl.train.stage2 import run_stage2
 DATA_ENV = "CAPS_RL_DATA"  # where named datasets live (default: <repo>/data)
 CELL_CONFIG = "offline_cell.json"
 STAGE1_FILE, IDS_FILE = "stage1.pt", "cluster_ids.pt"
+STAGE1_PROGRESS_FILE = "stage1_progress.pt"  # stage I's mid-fit checkpoint (removed at its end)
+# the config keys that change no result of the cell (how it shows and checkpoints its progress):
+# a re-run may set them otherwise in the same run dir
+RUN_FREE_KEYS = (("progress",), ("offline", "stage1_save_every"))
 # the config keys a stage I fit never reads: two cells that differ only here fit the same stage I
 STAGE1_FREE_KEYS = (
     ("run_dir",),
-    ("progress",),
+    *RUN_FREE_KEYS,
     ("stage2", "steps"),
     ("offline", "uniform_first"),
     ("offline", "snapshots"),
@@ -106,15 +114,20 @@ def _write_atomic(path: Path, obj: Any) -> None:
         save_checkpoint(path, obj)
 
 
-def stage1_key(config: dict) -> dict:
-    """A cell's config (``offline_cell.json``'s form) less ``STAGE1_FREE_KEYS``."""
+def _without(config: dict, paths: Iterable[tuple[str, ...]]) -> dict:
+    """``config`` (``offline_cell.json``'s form: JSON values) less the keys at ``paths``."""
     key = json.loads(json.dumps(config, default=str))
-    for path in STAGE1_FREE_KEYS:
+    for path in paths:
         node = key
         for k in path[:-1]:
             node = node.get(k, {})
         node.pop(path[-1], None)
     return key
+
+
+def stage1_key(config: dict) -> dict:
+    """A cell's config (``offline_cell.json``'s form) less ``STAGE1_FREE_KEYS``."""
+    return _without(config, STAGE1_FREE_KEYS)
 
 
 def find_stage1(config: dict, candidates: Iterable[Path], samples: int) -> Path | None:
@@ -147,10 +160,7 @@ def train_offline_cell(cfg: TrainConfig, print_fn=print, stage1_from: Iterable[P
     mine = as_dict(cfg)
     saved = run_dir / CELL_CONFIG
     if saved.is_file():
-        old = json.loads(saved.read_text())
-        if {k: v for k, v in old.items() if k != "progress"} != {
-            k: v for k, v in json.loads(json.dumps(mine, default=str)).items() if k != "progress"
-        }:
+        if _without(json.loads(saved.read_text()), RUN_FREE_KEYS) != _without(mine, RUN_FREE_KEYS):
             raise ConfigError(
                 "run_dir", f"{str(run_dir)!r} holds an offline cell of another config"
             )
@@ -196,18 +206,28 @@ def train_offline_cell(cfg: TrainConfig, print_fn=print, stage1_from: Iterable[P
                     stage1_config(m, strategy.stage1_variant, cfg.sampler.num_clusters)
                 )
                 opt = make_optimizer(model, cfg.stage1)
+                progress_file = run_dir / STAGE1_PROGRESS_FILE
+                resume = None
+                if progress_file.is_file():
+                    resume = torch.load(progress_file, weights_only=True)
+                    rec["stage1_resumed_at"] = int(resume["step"])
+                    print_fn(f"[offline] stage I resumed after step {resume['step']}")
                 stats = run_stage1(
                     model,
                     rb,
                     phase_settings(cfg, cfg.stage1, 0, seeding.STAGE1_SALT),
                     optimizer=opt,
                     strategy=strategy,
+                    resume=resume,
+                    save_every=cfg.offline.stage1_save_every,
+                    save=lambda state: _write_atomic(progress_file, state),
                 )
                 rec["stage1_loss"] = stats.get("loss_last")
                 _write_atomic(
                     s1_file, {"stage1_cfg": asdict(model.cfg), "stage1": model.state_dict()}
                 )
                 _write_atomic(ids_file, stored_column(rb, "cluster_id"))
+                progress_file.unlink(missing_ok=True)
         elif strategy.labels is not None:  # k-means baselines, the oracle: nothing to train
             strategy.recluster(rb, batch_size=cfg.stage1.relabel_batch_size, progress=cfg.progress)
         rec["stage1_s"] = time.perf_counter() - tick

@@ -151,6 +151,14 @@ class StepStats:
         self.sums["grad_norm"] = self.sums.get("grad_norm", 0.0) + torch.as_tensor(grad_norm)
         return loss
 
+    def state_dict(self) -> dict:
+        """What a resumed phase needs to end with the same summary (a mid-phase checkpoint)."""
+        return {"sums": dict(self.sums), "first": self.first, "last": self.last}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.sums = dict(state["sums"])
+        self.first, self.last = state["first"], state["last"]
+
     def summary(self, steps: int) -> dict[str, float]:
         means = {k: float(v) / max(steps, 1) for k, v in self.sums.items()}
         return {**means, "steps": steps, "loss_first": self.first, "loss_last": self.last}

@@ -12,6 +12,7 @@ directly when no strategy is given).
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import torch
@@ -45,13 +46,29 @@ class Stage1RunConfig(StageRunConfig):
     relabel_batch_size: int = 256  # scenes per forward pass when labelling
 
 
-def run_stage1(model, buffer, cfg=None, *, optimizer=None, strategy=None) -> dict[str, float]:
+def run_stage1(
+    model,
+    buffer,
+    cfg=None,
+    *,
+    optimizer=None,
+    strategy=None,
+    resume: dict | None = None,
+    save_every: int = 0,
+    save: Callable[[dict], None] | None = None,
+) -> dict[str, float]:
     """Train `model` (a `Stage1Model`) `cfg.steps` steps on uniform buffer draws, then relabel.
 
     cfg: `Stage1RunConfig` or any object/dict with its field names. optimizer: kept by the caller
     for warm starts (None: a fresh AdamW with cfg.lr). strategy: the `SamplingStrategy` whose
     `recluster` writes the labels (None: VQ labels written directly). Returns scalars: mean and
     first/last losses, perplexity, live codes, restarts, samples/s, label statistics.
+
+    A long fit can be checkpointed inside the phase (an offline cell's stage I is up to an hour):
+    every ``save_every`` steps ``save`` gets the phase's state (`progress_state`: the step, model,
+    optimiser, draw generator, torch's RNG, the running statistics), and ``resume`` = such a state
+    continues from it; the end is the uninterrupted fit's, bit for bit on one machine (the VQ's
+    restart generator is a function of its own state).
     """
     cfg = resolve(cfg, Stage1RunConfig)
     n = len(buffer)
@@ -63,9 +80,25 @@ def run_stage1(model, buffer, cfg=None, *, optimizer=None, strategy=None) -> dic
     gen = torch.Generator().manual_seed(cfg.seed if cfg.seed is not None else torch.seed() % 2**31)
 
     step_stats = StepStats(LOG_KEYS)
+    start = 0
+    if resume is not None:
+        start = int(resume["step"])
+        if not 0 < start < cfg.steps:
+            raise ValueError(f"run_stage1: resume at step {start} of a {cfg.steps}-step phase")
+        model.load_state_dict(resume["model"])
+        optimizer.load_state_dict(resume["optimizer"])
+        gen.set_state(resume["generator"])
+        torch.set_rng_state(resume["torch_rng"])
+        step_stats.load_state_dict(resume["stats"])
     t0 = time.perf_counter()
     bar = tqdm(
-        range(cfg.steps), desc="stage I", unit="step", disable=not cfg.progress, dynamic_ncols=True
+        range(start, cfg.steps),
+        desc="stage I",
+        unit="step",
+        disable=not cfg.progress,
+        dynamic_ncols=True,
+        initial=start,
+        total=cfg.steps,
     )
     out = {}
     for step in bar:
@@ -83,6 +116,9 @@ def run_stage1(model, buffer, cfg=None, *, optimizer=None, strategy=None) -> dic
                 ppl=f"{float(out['perplexity']):.1f}",
                 live=int(out["live_codes"]),
             )
+        done = step + 1
+        if save is not None and save_every > 0 and done % save_every == 0 and done < cfg.steps:
+            save(progress_state(done, model, optimizer, gen, step_stats))
     bar.close()
     train_s = time.perf_counter() - t0
     stats = step_stats.summary(cfg.steps)
@@ -90,8 +126,8 @@ def run_stage1(model, buffer, cfg=None, *, optimizer=None, strategy=None) -> dic
         perplexity=model.vq.perplexity,
         live_codes=model.vq.live_codes,
         restarts=model.vq.restarts,
-        train_s=train_s,
-        samples_per_s=cfg.steps * cfg.batch_size / train_s if train_s > 0 else 0.0,
+        train_s=train_s,  # this process's part of the fit (all of it unless resumed)
+        samples_per_s=(cfg.steps - start) * cfg.batch_size / train_s if train_s > 0 else 0.0,
     )
     if cfg.relabel:
         stats.update(
@@ -100,6 +136,19 @@ def run_stage1(model, buffer, cfg=None, *, optimizer=None, strategy=None) -> dic
             )
         )
     return stats
+
+
+def progress_state(step: int, model, optimizer, gen: torch.Generator, stats: StepStats) -> dict:
+    """A stage I fit after ``step`` steps, as `run_stage1`'s ``resume`` takes it (tensors and
+    plain values only: it loads with ``weights_only=True``)."""
+    return {
+        "step": step,
+        "model": model.state_dict(),
+        "optimizer": optimizer.state_dict(),
+        "generator": gen.get_state(),
+        "torch_rng": torch.get_rng_state(),
+        "stats": stats.state_dict(),
+    }
 
 
 def relabel(

@@ -181,6 +181,65 @@ def test_a_cell_copies_the_same_stage1_fit_from_another_and_equals_its_own(tmp_p
     assert "steps" not in stage1_key(cfg)["stage2"] and "steps" in stage1_key(cfg)["stage1"]
 
 
+def test_a_cell_stopped_mid_stage1_continues_from_its_progress_checkpoint(
+    tmp_path, dataset, monkeypatch
+):
+    """A cell stopped inside stage I (right after its progress checkpoint at step 4 of 6) is
+    re-run: the fit continues from step 4 and ends as the uninterrupted cell's, fit, ids and
+    planner; the checkpoint is gone afterwards, and its interval may differ on the re-run (it
+    changes no result)."""
+    from caps_rl.experiments import offline_cell
+
+    def cell(name: str, *overrides: str) -> tuple[dict, list[str]]:
+        cfg = compose_train_config(
+            [
+                "preset=offline_smoke",
+                f"offline.dataset={dataset}",
+                "sampler.name=caps",
+                "stage1.steps=6",
+                f"run_dir={tmp_path / name}",
+                *overrides,
+            ]
+        )
+        said: list[str] = []
+        return offline_cell.train_offline_cell(cfg, print_fn=said.append), said
+
+    whole, _ = cell("whole", "offline.stage1_save_every=0")
+    write = offline_cell._write_atomic
+
+    def write_then_stop(path: Path, obj) -> None:
+        write(path, obj)
+        if path.name == offline_cell.STAGE1_PROGRESS_FILE and obj["step"] == 4:
+            raise KeyboardInterrupt
+
+    monkeypatch.setattr(offline_cell, "_write_atomic", write_then_stop)
+    with pytest.raises(KeyboardInterrupt):
+        cell("stopped", "offline.stage1_save_every=2")
+    progress = tmp_path / "stopped" / offline_cell.STAGE1_PROGRESS_FILE
+    assert torch.load(progress, weights_only=True)["step"] == 4
+    assert not (tmp_path / "stopped" / "stage1.pt").exists()
+    monkeypatch.setattr(offline_cell, "_write_atomic", write)
+    fit, resumed_from = offline_cell.run_stage1, []
+
+    def spy(*args, **kwargs):
+        resumed_from.append(kwargs["resume"]["step"])
+        return fit(*args, **kwargs)
+
+    monkeypatch.setattr(offline_cell, "run_stage1", spy)
+    resumed, said = cell("stopped", "offline.stage1_save_every=3")
+    assert resumed_from == [4] and "[offline] stage I resumed after step 4" in said
+    assert resumed["history"][0]["stage1_resumed_at"] == 4 and not progress.exists()
+    assert resumed["history"][0]["stage1_loss"] == whole["history"][0]["stage1_loss"]
+    for f in ("stage1.pt", "cluster_ids.pt"):
+        a = torch.load(tmp_path / "whole" / f, weights_only=True)
+        b = torch.load(tmp_path / "stopped" / f, weights_only=True)
+        assert torch.equal(a, b) if f == "cluster_ids.pt" else _same(a, b), f
+    mine, theirs = _weights(resumed["planner"]), _weights(whole["planner"])
+    assert all(torch.equal(mine[k], theirs[k]) for k in mine)
+    with pytest.raises(ConfigError, match="offline.stage1_save_every: .*-1"):
+        compose_train_config(["preset=offline_smoke", "offline.stage1_save_every=-1"])
+
+
 def _same(a, b) -> bool:
     """Two nested checkpoints (dicts of tensors and plain values) equal, tensor for tensor."""
     if isinstance(a, torch.Tensor):
