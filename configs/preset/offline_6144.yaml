@@ -5,8 +5,8 @@
 #   python scripts/collect.py suite=train_mix episodes=6144 seed=0 save_every=96 workers=2 output=data/train_mix_6144_s0
 # The model is the bench preset's (configs/continual_train.yaml). Stage I: three passes over the
 # data at batch 32 (the bench cell's 600 x 32 on about 6k samples). Stage II: PROVISIONAL, to be
-# sized by the val learning curve (SR on val against draws, uniform and caps): until then the bench
-# cell's 1,600 x 64 draws scaled by sqrt(size / 96).
+# sized by the val learning curve (offline_6144_curve: SR on val against draws, uniform and caps):
+# until then the bench cell's 1,600 x 64 draws scaled by sqrt(size / 96).
 progress: false
 stage1:
   steps: 35700
