@@ -3,36 +3,34 @@ report regenerates byte for byte from the cell JSONs alone."""
 
 from __future__ import annotations
 
+import itertools
 import json
 import subprocess
-import sys
 from pathlib import Path
 
 import pytest
+from runs import WarmScripts
 
 from caps_rl.config import ConfigError
 from caps_rl.experiments.grid import GridConfig, compose_train_config, to_grid_config
 
-ROOT = Path(__file__).resolve().parents[2]
-SCRIPT = ROOT / "scripts" / "benchmark.py"
-
 pytestmark = pytest.mark.slow
 
 
-def _bench(tmp_path: Path, *args: str) -> subprocess.CompletedProcess:
-    return subprocess.run(
-        [
-            sys.executable,
-            str(SCRIPT),
-            *args,
-            f"results_dir={tmp_path / 'results'}",
-            f"runs_dir={tmp_path / 'runs'}",
-            f"docs={tmp_path / 'docs' / 'results.md'}",
-        ],
-        capture_output=True,
-        text=True,
-        timeout=1200,
+_RUNS = itertools.count()  # each run's stdout and stderr files
+
+
+def _bench(scripts: WarmScripts, tmp_path: Path, *args: str) -> subprocess.CompletedProcess:
+    """``python scripts/benchmark.py args`` in ``tmp_path``, its outputs there too."""
+    return scripts.run(
+        "benchmark.py",
+        *args,
+        f"results_dir={tmp_path / 'results'}",
+        f"runs_dir={tmp_path / 'runs'}",
+        f"docs={tmp_path / 'docs' / 'results.md'}",
         cwd=tmp_path,
+        logs=tmp_path / "logs" / f"run{next(_RUNS)}",
+        timeout=1200,
     )
 
 
@@ -93,7 +91,7 @@ def test_a_noisy_grid_cell_trains_and_evaluates_under_noise(monkeypatch, tmp_pat
     assert variant_label({"cell": {"variant": "caps", "perception": "privileged"}}) == "caps"
 
 
-def test_smoke_grid_runs_caches_and_reports_byte_for_byte(tmp_path):
+def test_smoke_grid_runs_caches_and_reports_byte_for_byte(scripts, tmp_path):
     args = [
         "preset=smoke",
         "samplers=[expert,uniform,caps]",
@@ -105,13 +103,16 @@ def test_smoke_grid_runs_caches_and_reports_byte_for_byte(tmp_path):
     # first on val only; a second run with bench220 added evaluates the cells' committed planners
     # on it and retrains nothing, leaving the val evals as they were
     first = _bench(
-        tmp_path, *[a for a in args if not a.startswith("final_suites")], "final_suites=[val]"
+        scripts,
+        tmp_path,
+        *[a for a in args if not a.startswith("final_suites")],
+        "final_suites=[val]",
     )
     assert first.returncode == 0, first.stdout[-3000:] + first.stderr[-3000:]
     results = tmp_path / "results" / "smoke"
     val_only = json.loads((results / "caps_seed1.json").read_text())
     assert set(val_only["evals"]) == {"val"}
-    res = _bench(tmp_path, *args)
+    res = _bench(scripts, tmp_path, *args)
     assert res.returncode == 0, res.stdout[-3000:] + res.stderr[-3000:]
     assert res.stdout.count("adding final suite bench220") == 5 and "rounds in" not in res.stdout
     cells = sorted(p.name for p in results.glob("*_seed*.json"))
@@ -158,9 +159,9 @@ def test_smoke_grid_runs_caches_and_reports_byte_for_byte(tmp_path):
     # re-run: every cell is cached (nothing trains), and the report is the same, byte for byte
     before = {p: p.read_bytes() for p in (tmp_path / "docs").iterdir()}
     before[results / "summary.json"] = (results / "summary.json").read_bytes()
-    again = _bench(tmp_path, *args)
+    again = _bench(scripts, tmp_path, *args)
     assert again.returncode == 0, again.stderr[-3000:]
     assert again.stdout.count("cell skipped") == 5 and "rounds in" not in again.stdout
-    report = _bench(tmp_path, "report", "preset=smoke")
+    report = _bench(scripts, tmp_path, "report", "preset=smoke")
     assert report.returncode == 0, report.stderr[-3000:]
     assert {p: p.read_bytes() for p in before} == before

@@ -20,10 +20,16 @@ pytestmark = pytest.mark.slow
 
 
 def _bench(
-    tmp_path: Path, data: Path, *args: str, overrides: tuple[str, ...] = (), suites: str = "val"
+    scripts,
+    tmp_path: Path,
+    data: Path,
+    *args: str,
+    overrides: tuple[str, ...] = (),
+    suites: str = "val",
 ) -> subprocess.CompletedProcess:
     """scripts/benchmark.py on the offline smoke preset (test_grid's runner), on ``data``."""
     return grid_bench(
+        scripts,
         tmp_path,
         "preset=offline_smoke",
         "overrides=[" + ",".join(f"'{o}'" for o in [f"offline.dataset={data}", *overrides]) + "]",
@@ -49,8 +55,8 @@ def _weights(path: Path) -> dict:
     return torch.load(path, weights_only=True)["planner"]
 
 
-def test_offline_cells_run_cache_and_resume(tmp_path, dataset):
-    res = _bench(tmp_path, dataset, "samplers=[uniform,caps,caps_deferred]", "seeds=[0]")
+def test_offline_cells_run_cache_and_resume(scripts, tmp_path, dataset):
+    res = _bench(scripts, tmp_path, dataset, "samplers=[uniform,caps,caps_deferred]", "seeds=[0]")
     assert res.returncode == 0, res.stdout[-3000:] + res.stderr[-3000:]
     results = tmp_path / "results" / "offline_smoke"
     cells = sorted(p.name for p in results.glob("*_seed*.json"))
@@ -69,7 +75,7 @@ def test_offline_cells_run_cache_and_resume(tmp_path, dataset):
     assert summary["dataset"] == {"episodes": 4, "samples": samples}
 
     # cached: nothing trains again
-    again = _bench(tmp_path, dataset, "samplers=[uniform,caps,caps_deferred]", "seeds=[0]")
+    again = _bench(scripts, tmp_path, dataset, "samplers=[uniform,caps,caps_deferred]", "seeds=[0]")
     assert again.returncode == 0 and again.stdout.count("cell skipped") == 3
 
     # killed after stage I: the cell JSON and the planner are gone, stage I's files stay
@@ -78,7 +84,7 @@ def test_offline_cells_run_cache_and_resume(tmp_path, dataset):
     (results / "caps_seed0.json").unlink()
     (run_dir / "planner.pt").unlink()
     (run_dir / "stage2.json").unlink()
-    res = _bench(tmp_path, dataset, "samplers=[caps]", "seeds=[0]")
+    res = _bench(scripts, tmp_path, dataset, "samplers=[caps]", "seeds=[0]")
     assert res.returncode == 0, res.stderr[-3000:]
     assert "stage I done before" in res.stdout
     for key, value in _weights(results / "caps_seed0.planner.pt").items():
@@ -249,11 +255,12 @@ def _same(a, b) -> bool:
     return a == b
 
 
-def test_offline_learning_curve_cell(tmp_path, dataset):
+def test_offline_learning_curve_cell(scripts, tmp_path, dataset):
     """A cell with snapshots evaluates each on val into its JSON's ``curve``; the report tabulates
     the curve with CIs beside the final planner's point; without val among the final suites the
     grid refuses, naming the key."""
     res = _bench(
+        scripts,
         tmp_path,
         dataset,
         "samplers=[uniform]",
@@ -270,6 +277,7 @@ def test_offline_learning_curve_cell(tmp_path, dataset):
     assert all(len(p["sr"]) == 3 and p["seeds"] == [0] for p in points)
     (tmp_path / "b").mkdir()
     bad = _bench(
+        scripts,
         tmp_path / "b",
         dataset,
         "samplers=[uniform]",

@@ -1,4 +1,5 @@
-"""Shared by the end-to-end tests: how a script is run, and what two runs are compared on."""
+"""Shared by the end-to-end tests (tests/e2e, and the grid tests of tests/experiments): how a
+script is run, and what two runs are compared on."""
 
 from __future__ import annotations
 
@@ -15,7 +16,7 @@ import torch
 from caps_rl.checkpoint import load_tensordict
 from caps_rl.run.state import STATE_FILE
 
-ROOT = Path(__file__).resolve().parents[2]
+ROOT = Path(__file__).resolve().parents[1]
 SCRIPT = ROOT / "scripts" / "continual_train.py"
 # a continual run of a few episodes and a handful of optimiser steps (the machine has 2 shared cores)
 TINY = [
