@@ -657,6 +657,7 @@ class EpisodeCollector:
         self._collector = None
         self._iter = None
         self._manager = None
+        self._owns_ray = False  # this collector started the Ray connection (and ends it)
         self._jobs = None
         self._weights: Any = {}
 
@@ -668,8 +669,9 @@ class EpisodeCollector:
         self.close()
 
     def close(self) -> None:
-        """Stop the workers, the job-queue manager and this process's Ray connection (a local Ray
-        instance started for the collection ends with it; a cluster's nodes keep running)."""
+        """Stop the workers, the job-queue manager and the Ray connection this collector opened (a
+        local Ray instance started for the collection ends with it; a cluster's nodes keep running,
+        and a connection the caller opened before is left to the caller)."""
         self._stop_collector()
         if self._manager is not None:
             self._manager.shutdown()
@@ -678,8 +680,9 @@ class EpisodeCollector:
             import ray
 
             self._jobs, self._weights = None, {}
-            if ray.is_initialized():
+            if self._owns_ray and ray.is_initialized():
                 ray.shutdown()
+            self._owns_ray = False
 
     def _stop_collector(self) -> None:
         if self._collector is not None:
@@ -718,6 +721,7 @@ class EpisodeCollector:
         import ray
 
         if not ray.is_initialized():
+            self._owns_ray = True
             cfg = self.cfg
             init = (
                 {"address": cfg.ray_address}

@@ -225,7 +225,9 @@ def test_the_policy_plans_on_its_device_from_cpu_frames():
 def test_ray_backend_keeps_its_collectors_across_calls_and_equals_the_process_backend():
     """Two collect calls (two rounds, the learner driving in the second) on one local Ray instance
     run on the same remote collectors, fed through the Ray job queue, and give exactly the samples
-    the process backend gives for the same jobs."""
+    the process backend gives for the same jobs. The instance is the caller's (started before, as
+    a user's own Ray would be): the collector uses it and leaves it running. (A collector that
+    starts a local instance itself: tests/e2e/test_continual_train.py's Ray run.)"""
     import ray  # (the [ray] extra: `make test` installs it; missing ray fails here)
 
     specs = suite("train_mix", n_episodes=4, seed=0)
@@ -245,8 +247,10 @@ def test_ray_backend_keeps_its_collectors_across_calls_and_equals_the_process_ba
         assert collectors[0] is collectors[1], f"{backend}: the collector was rebuilt"
         return out
 
+    ray.init(num_cpus=2, include_dashboard=False)
     try:
         on_ray = collect("ray")
+        assert ray.is_initialized(), "the collector shut down the caller's Ray"
     finally:
         ray.shutdown()
     on_processes = collect("process")
