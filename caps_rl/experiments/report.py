@@ -58,6 +58,9 @@ LABELS = {
     "caps": "CAPS",
     "caps_no_agents": "CAPS, no agent context",
     "caps_no_agents_map": "CAPS, no agent / map context",
+    # the data-scale study's two more rows (caps_rl/experiments/scale.py)
+    "caps_oracle": "CAPS, oracle clusters (family x critical)",
+    "caps_deferred": "CAPS, deferred (uniform first half)",
 }
 METRICS = ("sr", "ds", "rc", "collision", "timeout", "completion_time_s", "min_ttc_s")
 EXPERT_ROW = "expert"  # rule-based: no paired comparison with a learned baseline
@@ -565,7 +568,7 @@ def plot_family_sr(summary: Mapping, path: Path) -> None:
     import matplotlib.pyplot as plt
 
     s = summary["samplers"]
-    names = [v for v in (*TABLE1, *TABLE2) if v in s]
+    names = [v for v in (*TABLE1, *TABLE2, "caps_oracle", "caps_deferred") if v in s]
     names = list(dict.fromkeys(names))
     fig, ax = plt.subplots(figsize=(12, 4))
     width = 0.8 / max(len(names), 1)
@@ -776,7 +779,8 @@ def write_report(
     docs = Path(docs)
     fam_png = docs.with_name(f"{preset}_family_sr.png")
     curve_png = docs.with_name(f"{preset}_val_curve.png")
-    plot_family_sr(bench, fam_png)
+    # per family on bench220, or on val for a preset whose cells have no bench220 yet
+    plot_family_sr(bench if bench["samplers"] else val, fam_png)
     curve = summarize_curve(cells)
     # the continual sizing runs belong to the continual presets; an offline curve has its own
     sizing = {} if curve else load_sizing_curves(results_dir)

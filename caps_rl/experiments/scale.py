@@ -37,11 +37,6 @@ HOST_PRESET = "bench"  # whose report (docs/results.md) carries the study
 CURVE_ROWS = ("uniform", "caps", "caps_oracle", "caps_deferred")  # plotted; others only tabulated
 DAGGER_ROWS = ("uniform", "caps")  # DAgger against behaviour cloning: these samplers
 SUITE = "val"  # the curve is measured on val; Tables I and II at scale on bench220
-NAMES = {
-    **LABELS,
-    "caps_oracle": "CAPS, oracle clusters (family x critical)",
-    "caps_deferred": "CAPS, deferred (uniform first half)",
-}
 
 
 def size_presets(results_dir: str | Path) -> dict[int, str]:
@@ -192,7 +187,7 @@ def dagger_table(dagger: Mapping) -> str:
     rows = [
         [
             f"{int(e):,}",
-            NAMES.get(name, name),
+            LABELS.get(name, name),
             str(len(r["seeds"])),
             f"`{d['continual']}`: {r['dagger_samples']:,} / {_fmt(r['dagger_sr'])}",
             f"`{d['offline']}`: {r['bc_samples']:,} / {_fmt(r['bc_sr'])}",
@@ -237,7 +232,7 @@ def scale_table(summary: Mapping) -> str:
             for s in sizes.values():
                 e = s["samplers"].get(name)
                 cols.append("–" if e is None else f"{_fmt(e.get(key))} ({len(e['seeds'])})")
-            rows.append([NAMES.get(name, name), words, *cols])
+            rows.append([LABELS.get(name, name), words, *cols])
     return _table(head, rows)
 
 
@@ -263,7 +258,7 @@ def plot_scale(summary: Mapping, path: Path) -> None:
             if not pts:
                 continue
             xs = [p[0] for p in pts]
-            (line,) = ax.plot(xs, [p[1][0] for p in pts], marker="o", label=NAMES.get(name, name))
+            (line,) = ax.plot(xs, [p[1][0] for p in pts], marker="o", label=LABELS.get(name, name))
             ax.fill_between(
                 xs,
                 [p[1][1] for p in pts],
@@ -311,7 +306,7 @@ def drawn_at_size(cells: Sequence[Mapping]) -> str:
         return "–" if not vals else f"{float(sum(vals) / len(vals)):.3g}"
 
     rows = [
-        [NAMES.get(v, v), *(mean(k, recs) for k, _ in DRAWN_COLUMNS)]
+        [LABELS.get(v, v), *(mean(k, recs) for k, _ in DRAWN_COLUMNS)]
         for v, recs in ((v, groups[v]) for v in _order(set(groups)))
     ]
     return _table(["sampler", *(h for _, h in DRAWN_COLUMNS)], rows)
