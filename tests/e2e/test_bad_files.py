@@ -23,9 +23,9 @@ from pathlib import Path
 import pytest
 import torch
 from code_running import RunsCode
+from runs import COLLECT, OFFLINE_TINY, TINY, WarmScripts, run_script, run_tool
 
 from caps_rl.checkpoint import load_tensordict
-from runs import COLLECT, OFFLINE_TINY, TINY, WarmScripts, run_script, run_tool
 
 pytestmark = pytest.mark.slow
 ROUND = "round_0001"  # the last round of the source run: what a resume reads

@@ -16,11 +16,11 @@ from pathlib import Path
 
 import pytest
 import torch
+from runs import ROOT, SCRIPT, TINY, read_until, run_script, script_env, start_script
 
 from caps_rl.checkpoint import load_checkpoint, load_tensordict
 from caps_rl.run.seeding import EPISODE_STRIDE, round_specs
 from caps_rl.train.trainer import ContinualTrainer
-from runs import ROOT, SCRIPT, TINY, read_until, run_script, script_env, start_script
 
 WANDB = str(Path(sys.executable).with_name("wandb"))
 pytestmark = pytest.mark.slow

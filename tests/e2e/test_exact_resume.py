@@ -22,7 +22,6 @@ import time
 from pathlib import Path
 
 import pytest
-
 from runs import SCRIPT, differences, fingerprint, read_until, script_env, start_script
 
 QUIET = ["progress=false", "logger.mode=disabled"]

@@ -11,10 +11,10 @@ import json
 import subprocess
 
 import pytest
+from runs import COLLECT, OFFLINE_TINY, run_tool
 
 from caps_rl.checkpoint import load_checkpoint
 from caps_rl.train.offline import CollectRunConfig, collect_dataset
-from runs import COLLECT, OFFLINE_TINY, run_tool
 
 pytestmark = pytest.mark.slow
 

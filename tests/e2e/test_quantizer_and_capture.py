@@ -7,9 +7,9 @@ import json
 
 import pytest
 import torch
+from runs import run_script, run_tool
 
 from caps_rl.run.state import load_state
-from runs import run_script, run_tool
 
 pytestmark = pytest.mark.slow
 QUIET = ["collect.workers=0", "eval.every=0", "logger.mode=disabled"]

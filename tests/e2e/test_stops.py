@@ -17,8 +17,6 @@ from pathlib import Path
 
 import pytest
 import torch
-
-from caps_rl.run.state import STATE_FILE, is_leftover
 from runs import (
     SCRIPT,
     TINY,
@@ -29,6 +27,8 @@ from runs import (
     script_env,
     start_script,
 )
+
+from caps_rl.run.state import STATE_FILE, is_leftover
 
 DRIVER = Path(__file__).with_name("stop_driver.py")
 RUN = ["rounds=2", "collect.workers=2", "eval.limit=2", "eval.workers=2", "logger.mode=disabled"]
