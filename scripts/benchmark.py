@@ -6,7 +6,8 @@
 
 Config: configs/grid.yaml on caps_rl/experiments/grid.py::GridConfig, key=value overrides. Every cell
 is cached: a re-run skips finished cells and resumes an interrupted one. Bad values exit with status 2
-naming the key.
+naming the key; SIGTERM or Ctrl-C stops a cell at once (never inside a file it writes) and exits with
+128 + the signal number.
 """
 
 from __future__ import annotations
@@ -23,6 +24,7 @@ def main(argv: list[str]) -> None:
     from caps_rl.experiments.grid import load_grid_config, run_grid
     from caps_rl.experiments.report import write_report
     from caps_rl.experiments.scale import HOST_PRESET, write_scale
+    from caps_rl.stops import StopRequested
 
     try:
         grid = load_grid_config(argv)
@@ -35,6 +37,9 @@ def main(argv: list[str]) -> None:
         except ConfigError as exc:  # a cell's continual_train config (preset, variant overrides)
             print(f"benchmark.py: config error: {exc}", file=sys.stderr)
             sys.exit(EXIT_BAD_INPUT)
+        except StopRequested as exc:  # SIGTERM / Ctrl-C inside a cell: the same command resumes it
+            print(f"benchmark.py: {exc}; the same command resumes the grid", file=sys.stderr)
+            sys.exit(exc.exit_code)
     # the continual report also carries the data-scale study of the offline presets
     appendix = write_scale(grid.results_dir, grid.docs) if grid.preset == HOST_PRESET else []
     write_report(grid.results_dir, grid.preset, grid.docs, appendix)

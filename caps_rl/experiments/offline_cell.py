@@ -55,6 +55,7 @@ from caps_rl.models.files import load_stage1, planner_entries, trained_perceptio
 from caps_rl.models.planner import Planner, PlannerConfig, Stage1Model
 from caps_rl.run import seeding
 from caps_rl.run.state import REPO_ROOT
+from caps_rl.stops import StopGuard
 from caps_rl.train.clusters import make_strategy
 from caps_rl.train.common import make_ema, make_optimizer, phase_settings
 from caps_rl.train.stage1 import run_stage1
@@ -63,6 +64,9 @@ from caps_rl.train.stage2 import run_stage2
 DATA_ENV = "CAPS_RL_DATA"  # where named datasets live (default: <repo>/data)
 CELL_CONFIG = "offline_cell.json"
 STAGE1_FILE, IDS_FILE = "stage1.pt", "cluster_ids.pt"
+SCRATCH_NAME = (
+    "buffer"  # the live buffer's scratch copy of the dataset: .buffer.scratch-* in the run dir
+)
 STAGE1_PROGRESS_FILE = "stage1_progress.pt"  # stage I's mid-fit checkpoint (removed at its end)
 # the config keys that change no result of the cell (how it shows and checkpoints its progress):
 # a re-run may set them otherwise in the same run dir
@@ -153,7 +157,20 @@ def find_stage1(config: dict, candidates: Iterable[Path], samples: int) -> Path 
 def train_offline_cell(cfg: TrainConfig, print_fn=print, stage1_from: Iterable[Path] = ()) -> dict:
     """Train one offline cell into ``cfg.run_dir``; returns ``{"history": [record], "planner":
     path, "dataset": {...}}`` (one record: the phases' figures, as a trainer round's).
-    ``stage1_from``: run dirs of other cells whose stage I this one may copy (``find_stage1``)."""
+    ``stage1_from``: run dirs of other cells whose stage I this one may copy (``find_stage1``).
+
+    SIGTERM or Ctrl-C raises `StopRequested` at once (after the file being written, never inside
+    it), and the cell's scratch copy of the dataset (as large as the dataset) is removed on the way
+    out; a re-run of the same cell continues from what was written."""
+    with StopGuard() as guard:
+        return _train_cell(cfg, print_fn, stage1_from, guard)
+
+
+def _train_cell(cfg: TrainConfig, print_fn, stage1_from: Iterable[Path], guard: StopGuard) -> dict:
+    def write(file: Path, obj: Any) -> None:
+        with guard.critical():  # a stop waits for the file: each is whole or absent
+            _write_atomic(file, obj)
+
     path = check_dataset(cfg)
     run_dir = Path(cfg.run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
@@ -165,12 +182,14 @@ def train_offline_cell(cfg: TrainConfig, print_fn=print, stage1_from: Iterable[P
                 "run_dir", f"{str(run_dir)!r} holds an offline cell of another config"
             )
     else:
-        _write_atomic(saved, mine)
+        write(saved, mine)
     if cfg.threads > 0:
         torch.set_num_threads(cfg.threads)
     rec: dict[str, Any] = {"round": 0}
     t0 = time.perf_counter()
-    scratch = scratch_for(run_dir / "buffer")
+    for stale in run_dir.glob(f".{SCRATCH_NAME}.scratch-*"):  # left by a SIGKILLed try
+        shutil.rmtree(stale, ignore_errors=True)
+    scratch = scratch_for(run_dir / SCRATCH_NAME)
     try:
         info = dataset_info(path, cfg.offline.episodes)
         strategy = make_strategy(replace(cfg, buffer=replace(cfg.buffer, capacity=info["samples"])))
@@ -192,7 +211,7 @@ def train_offline_cell(cfg: TrainConfig, print_fn=print, stage1_from: Iterable[P
             donor = find_stage1(mine, others, len(rb))
             if donor is not None:  # the same fit, made by another cell: copied, not refitted
                 for name in (STAGE1_FILE, IDS_FILE):
-                    save_checkpoint(run_dir / name, torch.load(donor / name, weights_only=True))
+                    write(run_dir / name, torch.load(donor / name, weights_only=True))
                 rec["stage1_from"] = f"{donor.parent.name}/{donor.name}"
                 print_fn(f"[offline] stage I of the same fit copied from {donor}")
         if strategy.needs_stage1:
@@ -220,13 +239,11 @@ def train_offline_cell(cfg: TrainConfig, print_fn=print, stage1_from: Iterable[P
                     strategy=strategy,
                     resume=resume,
                     save_every=cfg.offline.stage1_save_every,
-                    save=lambda state: _write_atomic(progress_file, state),
+                    save=lambda state: write(progress_file, state),
                 )
                 rec["stage1_loss"] = stats.get("loss_last")
-                _write_atomic(
-                    s1_file, {"stage1_cfg": asdict(model.cfg), "stage1": model.state_dict()}
-                )
-                _write_atomic(ids_file, stored_column(rb, "cluster_id"))
+                write(s1_file, {"stage1_cfg": asdict(model.cfg), "stage1": model.state_dict()})
+                write(ids_file, stored_column(rb, "cluster_id"))
                 progress_file.unlink(missing_ok=True)
         elif strategy.labels is not None:  # k-means baselines, the oracle: nothing to train
             strategy.recluster(rb, batch_size=cfg.stage1.relabel_batch_size, progress=cfg.progress)
@@ -271,9 +288,7 @@ def train_offline_cell(cfg: TrainConfig, print_fn=print, stage1_from: Iterable[P
                 def on_step(done_steps: int) -> None:
                     if offset + done_steps in wanted:
                         file = run_dir / snapshot_name(offset + done_steps)
-                        _write_atomic(
-                            file, {**planner_entries(deployed), "trained_perception": trained}
-                        )
+                        write(file, {**planner_entries(deployed), "trained_perception": trained})
                         snapshots[str(offset + done_steps)] = file.name
 
                 return on_step
@@ -301,10 +316,8 @@ def train_offline_cell(cfg: TrainConfig, print_fn=print, stage1_from: Iterable[P
                 "stage2_draws": steps * cfg.stage2.batch_size,
                 "snapshots": snapshots,
             }
-            _write_atomic(run_dir / "stage2.json", done)
-            _write_atomic(
-                planner_file, {**planner_entries(deployed), "trained_perception": trained}
-            )
+            write(run_dir / "stage2.json", done)
+            write(planner_file, {**planner_entries(deployed), "trained_perception": trained})
             rec.update(done)
         rec["stage2_s"] = time.perf_counter() - tick
     finally:

@@ -16,6 +16,8 @@ from caps_rl.config import ConfigError
 from caps_rl.experiments.grid import compose_train_config
 from caps_rl.train.offline import CollectRunConfig, collect_dataset
 
+ROOT = Path(__file__).resolve().parents[2]
+
 pytestmark = pytest.mark.slow
 
 
@@ -244,6 +246,62 @@ def test_a_cell_stopped_mid_stage1_continues_from_its_progress_checkpoint(
     assert all(torch.equal(mine[k], theirs[k]) for k in mine)
     with pytest.raises(ConfigError, match="offline.stage1_save_every: .*-1"):
         compose_train_config(["preset=offline_smoke", "offline.stage1_save_every=-1"])
+
+
+def test_sigterm_inside_stage1_exits_143_removes_the_scratch_and_the_rerun_continues(
+    scripts, tmp_path, dataset
+):
+    """benchmark.py stopped by SIGTERM inside a cell's stage I: exit 128 + 15 with one line, the
+    cell's scratch copy of the dataset gone (it is as large as the dataset), the progress
+    checkpoint kept; the same command continues the fit from it, and a scratch left by a SIGKILLed
+    try is removed when the cell starts again."""
+    import os
+    import signal
+    import time
+
+    from runs import start_script
+
+    from caps_rl.experiments.offline_cell import STAGE1_PROGRESS_FILE
+
+    budget = ("stage1.steps=400", "offline.stage1_save_every=20")
+    args = [
+        "preset=offline_smoke",
+        "overrides=['" + "','".join([f"offline.dataset={dataset}", *budget]) + "']",
+        "final_suites=[val]",
+        "final_limit=2",
+        "eval_workers=0",
+        "samplers=[caps]",
+        "seeds=[0]",
+        f"results_dir={tmp_path / 'results'}",
+        f"runs_dir={tmp_path / 'runs'}",
+        f"docs={tmp_path / 'docs' / 'results.md'}",
+    ]
+    run_dir = tmp_path / "runs" / "offline_smoke" / "caps_seed0"
+    progress = run_dir / STAGE1_PROGRESS_FILE
+    proc = start_script(
+        [str(ROOT / "scripts" / "benchmark.py"), *args], tmp_path, merge_stderr=False
+    )
+    try:
+        deadline = time.monotonic() + 300
+        while not progress.is_file():
+            assert proc.poll() is None and time.monotonic() < deadline, proc.communicate()
+            time.sleep(0.02)
+        os.killpg(proc.pid, signal.SIGTERM)
+        out, err = proc.communicate(timeout=120)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+    assert proc.returncode == 128 + signal.SIGTERM, out[-2000:] + err[-2000:]
+    assert "benchmark.py: stopped by SIGTERM; the same command resumes the grid" in err
+    assert progress.is_file() and not (run_dir / "stage1.pt").exists()
+    assert not list(run_dir.glob(".buffer.scratch-*"))
+    stale = run_dir / ".buffer.scratch-killed"  # what a SIGKILL of the cell would leave
+    (stale / "rb").mkdir(parents=True)
+    again = grid_bench(scripts, tmp_path, *args[:-3])
+    assert again.returncode == 0, again.stdout[-3000:] + again.stderr[-3000:]
+    assert "[offline] stage I resumed after step" in again.stdout
+    assert not stale.exists() and not progress.exists()
+    assert (tmp_path / "results" / "offline_smoke" / "caps_seed0.json").is_file()
 
 
 def _same(a, b) -> bool:
