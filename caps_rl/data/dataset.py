@@ -38,11 +38,12 @@ from typing import Any
 import highway_env
 import torch
 from tensordict import TensorDictBase
-from torchrl.data import TensorDictReplayBuffer
+from torchrl.data import RandomSampler, TensorDictReplayBuffer, TensorStorage
 from torchrl.data.replay_buffers.samplers import Sampler
 
-from caps_rl.checkpoint import CheckpointError, load_json, reading
+from caps_rl.checkpoint import CheckpointError, load_json, load_tensordict, reading
 from caps_rl.data.buffer import (
+    CLUSTER_KEY,
     _saved_storage,
     add_samples,
     finite_mask,
@@ -50,6 +51,7 @@ from caps_rl.data.buffer import (
     load_buffer,
     make_buffer,
     read_manifest,
+    register_items,
     save_buffer,
 )
 from caps_rl.data.collect import CollectStats, EpisodeCollector
@@ -272,6 +274,84 @@ def load_dataset(
         raise CheckpointError(
             Path(path), "dataset", f"holds {len(rb)} samples, its manifest {info['samples']}"
         )
+    return rb, info
+
+
+FLAT_SUFFIX = ".flat"  # <dataset>.flat: all its samples as one memory map, built once
+FLAT_SOURCE = "source.json"  # the dataset manifest the flat copy was made from
+
+
+def flat_path(path: str | os.PathLike) -> Path:
+    return Path(str(Path(path).absolute()) + FLAT_SUFFIX)
+
+
+def flat_dataset(path: str | os.PathLike, log: Callable[[str], None] = print) -> TensorDictBase:
+    """Every sample of the dataset, in episode-id order, as one memory-mapped TensorDict.
+
+    Built once beside the dataset (``<dataset>.flat``, as large as the dataset; a temp directory
+    renamed into place, so two cells starting together build it at most twice and keep one) and
+    rebuilt when the dataset's manifest changes (a build continued). Every rung is a prefix of it,
+    so the cells reading one dataset share one copy in the page cache instead of a copy each.
+    """
+    path = Path(path)
+    manifest = read_dataset(path)
+    source = json.dumps(manifest, sort_keys=True, default=str)
+    flat = flat_path(path)
+    if (flat / FLAT_SOURCE).is_file() and (flat / FLAT_SOURCE).read_text() != source:
+        shutil.rmtree(flat)  # the dataset grew since (a continued build)
+    if not (flat / FLAT_SOURCE).is_file():
+        t0 = time.perf_counter()
+        for old in flat.parent.glob(f"{flat.name}.tmp-*"):  # a build whose process was killed
+            if not _alive(old.name.rpartition("-")[2]):
+                shutil.rmtree(old, ignore_errors=True)
+        tmp = flat.with_name(f"{flat.name}.tmp-{os.getpid()}")
+        shutil.rmtree(tmp, ignore_errors=True)
+        stop = _shards(manifest)[-1].stop if manifest["shards"] else 0
+        try:
+            _fill(path, manifest, 0, stop, None, 1, tmp)
+            (tmp / FLAT_SOURCE).write_text(source)
+            os.rename(tmp, flat)
+        except OSError:  # another process renamed its copy first: that one is the same
+            if not (flat / FLAT_SOURCE).is_file():
+                raise
+        finally:  # a stop or an error mid-build leaves no half copy (as large as the dataset)
+            shutil.rmtree(tmp, ignore_errors=True)
+        log(f"[dataset] flat copy {flat} built in {time.perf_counter() - t0:.0f} s")
+    return load_tensordict(flat, what="flat dataset copy")
+
+
+def _alive(pid: str) -> bool:
+    try:
+        os.kill(int(pid), 0)
+    except (ValueError, ProcessLookupError):
+        return False
+    except PermissionError:  # another user's process
+        return True
+    return True
+
+
+def load_dataset_view(
+    path: str | os.PathLike,
+    *,
+    episodes: int | None = None,
+    sampler: Sampler | None = None,
+    batch_size: int = 256,
+    log: Callable[[str], None] = print,
+) -> tuple[TensorDictReplayBuffer, dict]:
+    """`load_dataset`'s buffer, samples for samples, without a copy of its own: a TorchRL
+    `TensorStorage` over the first samples of `flat_dataset` (read through its memory map) with
+    a private ``cluster_id`` column in memory, the only one a cell writes. For datasets larger
+    than the page cache read by several cells at once (the 6,144 rung, 16.6 GB, on 24 GB)."""
+    info = dataset_info(path, episodes)
+    n = info["samples"]
+    view = flat_dataset(path, log)[:n]
+    view.set(CLUSTER_KEY, view.get(CLUSTER_KEY).clone())  # in memory: the dataset stays as built
+    rb = TensorDictReplayBuffer(
+        storage=TensorStorage(view),
+        sampler=sampler if sampler is not None else RandomSampler(),
+        batch_size=batch_size,
+    )
+    register_items(rb)
     return rb, info
 
 

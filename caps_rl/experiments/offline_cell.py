@@ -49,8 +49,8 @@ from torchrl.data import RandomSampler, TensorDictReplayBuffer
 from caps_rl.checkpoint import save_checkpoint, write_json_atomic
 from caps_rl.clustering.diagnostics import cluster_diagnostics, headline
 from caps_rl.config import ConfigError, TrainConfig, as_dict, stage1_config
-from caps_rl.data.buffer import scratch_for, stored_column, write_clusters
-from caps_rl.data.dataset import dataset_info, is_dataset_dir, load_dataset
+from caps_rl.data.buffer import stored_column, write_clusters
+from caps_rl.data.dataset import dataset_info, is_dataset_dir, load_dataset_view
 from caps_rl.models.files import load_stage1, planner_entries, trained_perception_entry
 from caps_rl.models.planner import Planner, PlannerConfig, Stage1Model
 from caps_rl.run import seeding
@@ -64,9 +64,7 @@ from caps_rl.train.stage2 import run_stage2
 DATA_ENV = "CAPS_RL_DATA"  # where named datasets live (default: <repo>/data)
 CELL_CONFIG = "offline_cell.json"
 STAGE1_FILE, IDS_FILE = "stage1.pt", "cluster_ids.pt"
-SCRATCH_NAME = (
-    "buffer"  # the live buffer's scratch copy of the dataset: .buffer.scratch-* in the run dir
-)
+SCRATCH_NAME = "buffer"  # .buffer.scratch-*: a live buffer's copy of the dataset (before the view)
 STAGE1_PROGRESS_FILE = "stage1_progress.pt"  # stage I's mid-fit checkpoint (removed at its end)
 # the config keys that change no result of the cell (how it shows and checkpoints its progress):
 # a re-run may set them otherwise in the same run dir
@@ -159,9 +157,10 @@ def train_offline_cell(cfg: TrainConfig, print_fn=print, stage1_from: Iterable[P
     path, "dataset": {...}}`` (one record: the phases' figures, as a trainer round's).
     ``stage1_from``: run dirs of other cells whose stage I this one may copy (``find_stage1``).
 
-    SIGTERM or Ctrl-C raises `StopRequested` at once (after the file being written, never inside
-    it), and the cell's scratch copy of the dataset (as large as the dataset) is removed on the way
-    out; a re-run of the same cell continues from what was written."""
+    The samples are read through `load_dataset_view` (the dataset's flat copy, shared by every
+    cell of every rung, built by the first cell that needs it). SIGTERM or Ctrl-C raises
+    `StopRequested` at once (after the file being written, never inside it); a re-run of the same
+    cell continues from what was written."""
     with StopGuard() as guard:
         return _train_cell(cfg, print_fn, stage1_from, guard)
 
@@ -187,141 +186,133 @@ def _train_cell(cfg: TrainConfig, print_fn, stage1_from: Iterable[Path], guard: 
         torch.set_num_threads(cfg.threads)
     rec: dict[str, Any] = {"round": 0}
     t0 = time.perf_counter()
-    for stale in run_dir.glob(f".{SCRATCH_NAME}.scratch-*"):  # left by a SIGKILLed try
+    for stale in run_dir.glob(f".{SCRATCH_NAME}.scratch-*"):  # left by a try of an older version
         shutil.rmtree(stale, ignore_errors=True)
-    scratch = scratch_for(run_dir / SCRATCH_NAME)
-    try:
-        info = dataset_info(path, cfg.offline.episodes)
-        strategy = make_strategy(replace(cfg, buffer=replace(cfg.buffer, capacity=info["samples"])))
-        rb, _ = load_dataset(
-            path,
-            episodes=cfg.offline.episodes,
-            sampler=strategy.sampler,
-            batch_size=cfg.stage2.batch_size,
-            scratch_dir=scratch,
-        )
-        rec.update(buffer=len(rb), samples=len(rb), load_s=time.perf_counter() - t0)
-        print_fn(f"[offline] {path.name}: {info['episodes']} episodes, {len(rb)} samples")
-        m = cfg.model
-        torch.manual_seed(cfg.seed)
-        tick = time.perf_counter()
-        s1_file, ids_file = run_dir / STAGE1_FILE, run_dir / IDS_FILE
-        if strategy.needs_stage1 and not (s1_file.is_file() and ids_file.is_file()):
-            others = [d for d in stage1_from if Path(d).resolve() != run_dir.resolve()]
-            donor = find_stage1(mine, others, len(rb))
-            if donor is not None:  # the same fit, made by another cell: copied, not refitted
-                for name in (STAGE1_FILE, IDS_FILE):
-                    write(run_dir / name, torch.load(donor / name, weights_only=True))
-                rec["stage1_from"] = f"{donor.parent.name}/{donor.name}"
-                print_fn(f"[offline] stage I of the same fit copied from {donor}")
-        if strategy.needs_stage1:
-            if s1_file.is_file() and ids_file.is_file():
-                model = load_stage1(s1_file)
-                ids = torch.load(ids_file, weights_only=True)
-                write_clusters(rb, torch.arange(len(rb)), ids)  # and the sampler's counts
-                print_fn(f"[offline] stage I done before: {s1_file}")
-            else:
-                model = Stage1Model(
-                    stage1_config(m, strategy.stage1_variant, cfg.sampler.num_clusters)
-                )
-                opt = make_optimizer(model, cfg.stage1)
-                progress_file = run_dir / STAGE1_PROGRESS_FILE
-                resume = None
-                if progress_file.is_file():
-                    resume = torch.load(progress_file, weights_only=True)
-                    rec["stage1_resumed_at"] = int(resume["step"])
-                    print_fn(f"[offline] stage I resumed after step {resume['step']}")
-                stats = run_stage1(
-                    model,
-                    rb,
-                    phase_settings(cfg, cfg.stage1, 0, seeding.STAGE1_SALT),
-                    optimizer=opt,
-                    strategy=strategy,
-                    resume=resume,
-                    save_every=cfg.offline.stage1_save_every,
-                    save=lambda state: write(progress_file, state),
-                )
-                rec["stage1_loss"] = stats.get("loss_last")
-                write(s1_file, {"stage1_cfg": asdict(model.cfg), "stage1": model.state_dict()})
-                write(ids_file, stored_column(rb, "cluster_id"))
-                progress_file.unlink(missing_ok=True)
-        elif strategy.labels is not None:  # k-means baselines, the oracle: nothing to train
-            strategy.recluster(rb, batch_size=cfg.stage1.relabel_batch_size, progress=cfg.progress)
-        rec["stage1_s"] = time.perf_counter() - tick
-        ids = stored_column(rb, "cluster_id").long()
-        if bool((ids >= 0).any()):
-            rec["clusters"] = headline(
-                cluster_diagnostics(
-                    ids,
-                    stored_column(rb, ("meta", "family")),
-                    stored_column(rb, ("meta", "critical")),
-                    cfg.sampler.num_clusters,
-                    nested_inner=cfg.sampler.nested_inner
-                    if cfg.sampler.weighting == "nested"
-                    else None,
-                )
-            )
-        tick = time.perf_counter()
-        planner_file = run_dir / "planner.pt"
-        if planner_file.is_file():
-            print_fn(f"[offline] stage II done before: {planner_file}")
-            done = json.loads((run_dir / "stage2.json").read_text())
-            rec.update(done)
+    info = dataset_info(path, cfg.offline.episodes)
+    strategy = make_strategy(replace(cfg, buffer=replace(cfg.buffer, capacity=info["samples"])))
+    rb, _ = load_dataset_view(
+        path,
+        episodes=cfg.offline.episodes,
+        sampler=strategy.sampler,
+        batch_size=cfg.stage2.batch_size,
+        log=print_fn,
+    )
+    rec.update(buffer=len(rb), samples=len(rb), load_s=time.perf_counter() - t0)
+    print_fn(f"[offline] {path.name}: {info['episodes']} episodes, {len(rb)} samples")
+    m = cfg.model
+    torch.manual_seed(cfg.seed)
+    tick = time.perf_counter()
+    s1_file, ids_file = run_dir / STAGE1_FILE, run_dir / IDS_FILE
+    if strategy.needs_stage1 and not (s1_file.is_file() and ids_file.is_file()):
+        others = [d for d in stage1_from if Path(d).resolve() != run_dir.resolve()]
+        donor = find_stage1(mine, others, len(rb))
+        if donor is not None:  # the same fit, made by another cell: copied, not refitted
+            for name in (STAGE1_FILE, IDS_FILE):
+                write(run_dir / name, torch.load(donor / name, weights_only=True))
+            rec["stage1_from"] = f"{donor.parent.name}/{donor.name}"
+            print_fn(f"[offline] stage I of the same fit copied from {donor}")
+    if strategy.needs_stage1:
+        if s1_file.is_file() and ids_file.is_file():
+            model = load_stage1(s1_file)
+            ids = torch.load(ids_file, weights_only=True)
+            write_clusters(rb, torch.arange(len(rb)), ids)  # and the sampler's counts
+            print_fn(f"[offline] stage I done before: {s1_file}")
         else:
-            torch.manual_seed(cfg.seed)
-            planner = Planner(
-                PlannerConfig(encoder=replace(m.encoder, use_future=False), decoder=m.decoder)
+            model = Stage1Model(stage1_config(m, strategy.stage1_variant, cfg.sampler.num_clusters))
+            opt = make_optimizer(model, cfg.stage1)
+            progress_file = run_dir / STAGE1_PROGRESS_FILE
+            resume = None
+            if progress_file.is_file():
+                resume = torch.load(progress_file, weights_only=True)
+                rec["stage1_resumed_at"] = int(resume["step"])
+                print_fn(f"[offline] stage I resumed after step {resume['step']}")
+            stats = run_stage1(
+                model,
+                rb,
+                phase_settings(cfg, cfg.stage1, 0, seeding.STAGE1_SALT),
+                optimizer=opt,
+                strategy=strategy,
+                resume=resume,
+                save_every=cfg.offline.stage1_save_every,
+                save=lambda state: write(progress_file, state),
             )
-            opt = make_optimizer(planner, cfg.stage2)
-            ema = make_ema(planner, cfg.stage2.ema_decay)
-            steps = cfg.stage2.steps
-            first = int(round(cfg.offline.uniform_first * steps))
-            deployed = planner if ema is None else ema.module
+            rec["stage1_loss"] = stats.get("loss_last")
+            write(s1_file, {"stage1_cfg": asdict(model.cfg), "stage1": model.state_dict()})
+            write(ids_file, stored_column(rb, "cluster_id"))
+            progress_file.unlink(missing_ok=True)
+    elif strategy.labels is not None:  # k-means baselines, the oracle: nothing to train
+        strategy.recluster(rb, batch_size=cfg.stage1.relabel_batch_size, progress=cfg.progress)
+    rec["stage1_s"] = time.perf_counter() - tick
+    ids = stored_column(rb, "cluster_id").long()
+    if bool((ids >= 0).any()):
+        rec["clusters"] = headline(
+            cluster_diagnostics(
+                ids,
+                stored_column(rb, ("meta", "family")),
+                stored_column(rb, ("meta", "critical")),
+                cfg.sampler.num_clusters,
+                nested_inner=cfg.sampler.nested_inner
+                if cfg.sampler.weighting == "nested"
+                else None,
+            )
+        )
+    tick = time.perf_counter()
+    planner_file = run_dir / "planner.pt"
+    if planner_file.is_file():
+        print_fn(f"[offline] stage II done before: {planner_file}")
+        done = json.loads((run_dir / "stage2.json").read_text())
+        rec.update(done)
+    else:
+        torch.manual_seed(cfg.seed)
+        planner = Planner(
+            PlannerConfig(encoder=replace(m.encoder, use_future=False), decoder=m.decoder)
+        )
+        opt = make_optimizer(planner, cfg.stage2)
+        ema = make_ema(planner, cfg.stage2.ema_decay)
+        steps = cfg.stage2.steps
+        first = int(round(cfg.offline.uniform_first * steps))
+        deployed = planner if ema is None else ema.module
 
-            trained = trained_perception_entry(cfg.perception, cfg.noise)
-            snapshots: dict[str, str] = {}
+        trained = trained_perception_entry(cfg.perception, cfg.noise)
+        snapshots: dict[str, str] = {}
 
-            def snapshot(offset: int):
-                """on_step of a stage II part that starts after ``offset`` steps."""
-                wanted = set(cfg.offline.snapshots)
+        def snapshot(offset: int):
+            """on_step of a stage II part that starts after ``offset`` steps."""
+            wanted = set(cfg.offline.snapshots)
 
-                def on_step(done_steps: int) -> None:
-                    if offset + done_steps in wanted:
-                        file = run_dir / snapshot_name(offset + done_steps)
-                        write(file, {**planner_entries(deployed), "trained_perception": trained})
-                        snapshots[str(offset + done_steps)] = file.name
+            def on_step(done_steps: int) -> None:
+                if offset + done_steps in wanted:
+                    file = run_dir / snapshot_name(offset + done_steps)
+                    write(file, {**planner_entries(deployed), "trained_perception": trained})
+                    snapshots[str(offset + done_steps)] = file.name
 
-                return on_step
+            return on_step
 
-            stats: dict[str, Any] = {}
-            if first:  # deferred re-weighting: uniform draws from the same storage first
-                uniform = TensorDictReplayBuffer(
-                    storage=rb.storage, sampler=RandomSampler(), batch_size=cfg.stage2.batch_size
-                )
-                run = {**phase_settings(cfg, cfg.stage2, 0, seeding.STAGE2_SALT), "steps": first}
-                stats["uniform"] = run_stage2(
-                    planner, opt, uniform, run, ema=ema, on_step=snapshot(0)
-                )
-            if steps - first:
-                salt = seeding.STAGE2_AFTER_UNIFORM_SALT if first else seeding.STAGE2_SALT
-                run = {**phase_settings(cfg, cfg.stage2, 0, salt), "steps": steps - first}
-                stats["sampler"] = run_stage2(
-                    planner, opt, rb, run, strategy=strategy, ema=ema, on_step=snapshot(first)
-                )
-            last = stats.get("sampler") or stats.get("uniform") or {}
-            done = {
-                "stage2_loss": last.get("loss_last"),
-                "draw_rare_share": _mean_draw(stats, "draw/rare_share"),
-                "draw_critical_share": _mean_draw(stats, "draw/critical_share"),
-                "stage2_draws": steps * cfg.stage2.batch_size,
-                "snapshots": snapshots,
-            }
-            write(run_dir / "stage2.json", done)
-            write(planner_file, {**planner_entries(deployed), "trained_perception": trained})
-            rec.update(done)
-        rec["stage2_s"] = time.perf_counter() - tick
-    finally:
-        shutil.rmtree(scratch, ignore_errors=True)
+        stats: dict[str, Any] = {}
+        if first:  # deferred re-weighting: uniform draws from the same storage first
+            uniform = TensorDictReplayBuffer(
+                storage=rb.storage, sampler=RandomSampler(), batch_size=cfg.stage2.batch_size
+            )
+            run = {**phase_settings(cfg, cfg.stage2, 0, seeding.STAGE2_SALT), "steps": first}
+            stats["uniform"] = run_stage2(planner, opt, uniform, run, ema=ema, on_step=snapshot(0))
+        if steps - first:
+            salt = seeding.STAGE2_AFTER_UNIFORM_SALT if first else seeding.STAGE2_SALT
+            run = {**phase_settings(cfg, cfg.stage2, 0, salt), "steps": steps - first}
+            stats["sampler"] = run_stage2(
+                planner, opt, rb, run, strategy=strategy, ema=ema, on_step=snapshot(first)
+            )
+        last = stats.get("sampler") or stats.get("uniform") or {}
+        done = {
+            "stage2_loss": last.get("loss_last"),
+            "draw_rare_share": _mean_draw(stats, "draw/rare_share"),
+            "draw_critical_share": _mean_draw(stats, "draw/critical_share"),
+            "stage2_draws": steps * cfg.stage2.batch_size,
+            "snapshots": snapshots,
+        }
+        write(run_dir / "stage2.json", done)
+        write(planner_file, {**planner_entries(deployed), "trained_perception": trained})
+        rec.update(done)
+    rec["stage2_s"] = time.perf_counter() - tick
     rec["wall_s"] = time.perf_counter() - t0
     dataset = {
         "name": path.name,

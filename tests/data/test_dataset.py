@@ -88,3 +88,37 @@ def test_other_config_or_simulation_is_refused(built, tmp_path):
     with pytest.raises(ValueError, match="output: .* another simulation"):
         collect_dataset(dataclasses.replace(a, output=str(out)))
     assert json.loads((out / MANIFEST).read_text())["sim"]["sha256"] == "0" * 16  # untouched
+
+
+def test_a_view_holds_the_loaded_samples_and_writes_only_its_own_cluster_ids(built, tmp_path):
+    """`load_dataset_view` (what an offline cell reads): every prefix is `load_dataset`'s buffer,
+    sample for sample, through one flat copy built once beside the dataset (a second view reuses
+    it); a cluster id written into one view is in that view only, never in the copy or the dataset;
+    a dataset that grew gets a new flat copy; a build's leftover of a killed process is removed."""
+    from caps_rl.data.buffer import stored_column, write_clusters
+    from caps_rl.data.dataset import FLAT_SOURCE, flat_path, load_dataset_view
+
+    _, a, _, _, _ = built
+    src = tmp_path / "a"
+    shutil.copytree(a.output, src)
+    said: list[str] = []
+    stale = flat_path(src).with_name(flat_path(src).name + ".tmp-999999999")
+    (stale / "x").mkdir(parents=True)
+    for n in (2, 5):
+        view, info = load_dataset_view(src, episodes=n, log=said.append)
+        same_samples(stored(view), stored(load_dataset(src, episodes=n)[0]))
+        assert len(view) == info["samples"]
+    assert len(said) == 1 and "flat copy" in said[0] and not stale.exists()  # built once
+    one, _ = load_dataset_view(src, episodes=5, log=said.append)
+    two, _ = load_dataset_view(src, episodes=5, log=said.append)
+    write_clusters(one, torch.arange(3), torch.tensor([7, 8, 9]))
+    assert stored_column(one, "cluster_id")[:3].tolist() == [7, 8, 9]
+    assert stored_column(two, "cluster_id")[:3].tolist() != [7, 8, 9]
+    assert stored_column(load_dataset(src)[0], "cluster_id")[:3].tolist() != [7, 8, 9]
+    # the dataset changes (its manifest does): the flat copy is made again
+    manifest = json.loads((src / MANIFEST).read_text())
+    manifest["note"] = "changed"
+    (src / MANIFEST).write_text(json.dumps(manifest))
+    load_dataset_view(src, episodes=5, log=said.append)
+    assert len(said) == 2
+    assert json.loads((flat_path(src) / FLAT_SOURCE).read_text())["note"] == "changed"

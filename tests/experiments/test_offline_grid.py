@@ -304,6 +304,48 @@ def test_sigterm_inside_stage1_exits_143_removes_the_scratch_and_the_rerun_conti
     assert (tmp_path / "results" / "offline_smoke" / "caps_seed0.json").is_file()
 
 
+@pytest.mark.parametrize("sampler", ["caps", "per"])
+def test_a_cell_on_the_dataset_view_trains_as_on_its_own_copy(
+    tmp_path, dataset, monkeypatch, sampler
+):
+    """An offline cell reads the dataset through the shared flat copy (`load_dataset_view`);
+    trained instead on a copy of its own (`load_dataset` into a scratch buffer, how cells read
+    before), it ends with the same stage I, cluster ids and planner, tensor for tensor (caps labels
+    its samples in the view; PER updates priorities from the loss)."""
+    from caps_rl.data.buffer import scratch_for
+    from caps_rl.data.dataset import load_dataset
+    from caps_rl.experiments import offline_cell
+
+    def cell(name: str) -> dict:
+        cfg = compose_train_config(
+            [
+                "preset=offline_smoke",
+                f"offline.dataset={dataset}",
+                f"sampler.name={sampler}",
+                f"run_dir={tmp_path / name}",
+            ]
+        )
+        return offline_cell.train_offline_cell(cfg, print_fn=lambda *_: None)
+
+    viewed = cell("view")
+
+    def own_copy(path, *, episodes, sampler, batch_size, log):
+        scratch = scratch_for(tmp_path / "copy" / "buffer")
+        return load_dataset(
+            path, episodes=episodes, sampler=sampler, batch_size=batch_size, scratch_dir=scratch
+        )
+
+    monkeypatch.setattr(offline_cell, "load_dataset_view", own_copy)
+    copied = cell("copy")
+    for f in ("stage1.pt", "cluster_ids.pt") if sampler == "caps" else ():
+        a = torch.load(tmp_path / "view" / f, weights_only=True)
+        b = torch.load(tmp_path / "copy" / f, weights_only=True)
+        assert torch.equal(a, b) if f == "cluster_ids.pt" else _same(a, b), f
+    mine, theirs = _weights(viewed["planner"]), _weights(copied["planner"])
+    assert all(torch.equal(mine[k], theirs[k]) for k in mine)
+    assert viewed["history"][0]["stage2_loss"] == copied["history"][0]["stage2_loss"]
+
+
 def _same(a, b) -> bool:
     """Two nested checkpoints (dicts of tensors and plain values) equal, tensor for tensor."""
     if isinstance(a, torch.Tensor):
