@@ -117,7 +117,9 @@ def _by_variant(cells: Iterable[Mapping], suite: str) -> dict[str, list[Mapping]
     return out
 
 
-def _ci(cells: Sequence[Mapping], suite: str, metric: str, keep=lambda row: True) -> list[float]:
+def cells_ci(
+    cells: Sequence[Mapping], suite: str, metric: str, keep=lambda row: True
+) -> list[float]:
     per_seed = [
         np.array([row_value(r, metric) for r in c["evals"][suite]["scenarios"] if keep(r)])
         for c in cells
@@ -126,7 +128,7 @@ def _ci(cells: Sequence[Mapping], suite: str, metric: str, keep=lambda row: True
     return None if any(np.isnan(x) for x in ci) else [round(x, 4) for x in ci]
 
 
-def _paired(
+def paired_ci(
     cells: Sequence[Mapping], base: Sequence[Mapping], suite: str, metric: str
 ) -> list[float] | None:
     """``metric`` of ``cells`` minus that of ``base`` (mean, lo, hi), paired: per training seed
@@ -171,11 +173,11 @@ def summarize(cells: Iterable[Mapping], suite: str = "bench220") -> dict:
         entry: dict = {"seeds": [c["cell"]["seed"] for c in group]}
         entry["scenarios"] = len(group[0]["evals"][suite]["scenarios"])
         for m in METRICS:
-            entry[m] = _ci(group, suite, m)
-        entry["rare_sr"] = _ci(group, suite, "sr", lambda r: r["family"] in RARE_FAMILIES)
+            entry[m] = cells_ci(group, suite, m)
+        entry["rare_sr"] = cells_ci(group, suite, "sr", lambda r: r["family"] in RARE_FAMILIES)
         present = {r["family"] for r in group[0]["evals"][suite]["scenarios"]}
         entry["families"] = {
-            f: {"sr": _ci(group, suite, "sr", lambda r, f=f: r["family"] == f)}
+            f: {"sr": cells_ci(group, suite, "sr", lambda r, f=f: r["family"] == f)}
             for f in FAMILIES
             if f in present
         }
@@ -184,7 +186,7 @@ def summarize(cells: Iterable[Mapping], suite: str = "bench220") -> dict:
         base = baseline_of(group[0]["cell"].get("perception", "privileged"))
         if variant != base and base in groups and variant != EXPERT_ROW:
             for m in ("sr", "ds"):
-                out[variant][f"{m}_vs_{base}"] = _paired(group, groups[base], suite, m)
+                out[variant][f"{m}_vs_{base}"] = paired_ci(group, groups[base], suite, m)
     out_summary = {
         "suite": suite,
         "ci": {"level": CI_LEVEL, "resamples": N_BOOT, "seed": BOOT_SEED},
@@ -202,14 +204,14 @@ def summarize(cells: Iterable[Mapping], suite: str = "bench220") -> dict:
 # ----------------------------------------------------------------------------- formatting
 
 
-def _fmt(ci: Sequence[float] | None, digits: int = 1) -> str:
+def fmt_ci(ci: Sequence[float] | None, digits: int = 1) -> str:
     if ci is None or any(np.isnan(x) for x in ci):
         return "–"
     m, lo, hi = ci
     return f"{m:.{digits}f} [{lo:.{digits}f}, {hi:.{digits}f}]"
 
 
-def _table(header: Sequence[str], rows: Sequence[Sequence[str]]) -> str:
+def md_table(header: Sequence[str], rows: Sequence[Sequence[str]]) -> str:
     lines = ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|"]
     lines += ["| " + " | ".join(r) + " |" for r in rows]
     return "\n".join(lines)
@@ -225,7 +227,7 @@ def _metric_rows(s: Mapping, variants, keys, paper: Mapping, paper_fmt) -> list[
         [
             LABELS.get(v, v),
             _seeds(s.get(v)),
-            *(_fmt(s.get(v) and s[v].get(k)) for k in keys),
+            *(fmt_ci(s.get(v) and s[v].get(k)) for k in keys),
             paper_fmt(paper[v]) if v in paper else "–",
         ]
         for v in variants
@@ -255,11 +257,16 @@ def table1(summary: Mapping) -> str:
     fam_rows = [
         [
             LABELS.get(v, v),
-            *(_fmt(s[v]["families"].get(f, {}).get("sr"), 0) if v in s else "–" for f in FAMILIES),
+            *(
+                fmt_ci(s[v]["families"].get(f, {}).get("sr"), 0) if v in s else "–"
+                for f in FAMILIES
+            ),
         ]
         for v in TABLE1
     ]
-    return _table(head, rows) + "\n\nPer-family success rate (%):\n\n" + _table(fam_head, fam_rows)
+    return (
+        md_table(head, rows) + "\n\nPer-family success rate (%):\n\n" + md_table(fam_head, fam_rows)
+    )
 
 
 def table2(summary: Mapping) -> str:
@@ -279,7 +286,7 @@ def table2(summary: Mapping) -> str:
         PAPER_TABLE2,
         lambda p: " / ".join(f"{x:.1f}" for x in p),
     )
-    return _table(head, rows)
+    return md_table(head, rows)
 
 
 def table3(summary: Mapping) -> str:
@@ -290,11 +297,11 @@ def table3(summary: Mapping) -> str:
     rows = [
         [
             LABELS.get(v, v),
-            *(_fmt(s[v][k]) for k in ("completion_time_s", "collision", "timeout", "min_ttc_s")),
+            *(fmt_ci(s[v][k]) for k in ("completion_time_s", "collision", "timeout", "min_ttc_s")),
         ]
         for v in order
     ]
-    return _table(head, rows)
+    return md_table(head, rows)
 
 
 def settings_table(val_summary: Mapping) -> str:
@@ -303,11 +310,11 @@ def settings_table(val_summary: Mapping) -> str:
         [
             v,
             _seeds(s[v]),
-            _fmt(s[v]["sr"]),
-            _fmt(s[v]["ds"]),
-            _fmt(s[v]["rare_sr"]),
-            _fmt(s[v]["timeout"]),
-            _fmt(s[v].get("sr_vs_uniform")),
+            fmt_ci(s[v]["sr"]),
+            fmt_ci(s[v]["ds"]),
+            fmt_ci(s[v]["rare_sr"]),
+            fmt_ci(s[v]["timeout"]),
+            fmt_ci(s[v].get("sr_vs_uniform")),
         ]
         for v in sorted(s)
         if (v.startswith("caps") or v.startswith("uniform")) and v not in OWN_TABLE_ROWS
@@ -321,7 +328,7 @@ def settings_table(val_summary: Mapping) -> str:
         "timeouts %",
         "SR - uniform (paired)",
     ]
-    return _table(head, rows)
+    return md_table(head, rows)
 
 
 def perception_table(summary: Mapping) -> str:
@@ -335,12 +342,12 @@ def perception_table(summary: Mapping) -> str:
                 LABELS.get(v, v),
                 f"{_seeds(s.get(v))} / {_seeds(s.get(noisy))}",
                 *(
-                    _fmt(s.get(name) and s[name].get(k))
+                    fmt_ci(s.get(name) and s[name].get(k))
                     for k in ("ds", "sr")
                     for name in (v, noisy)
                 ),
-                _fmt(s.get(noisy) and s[noisy].get("rare_sr")),
-                _fmt(s.get(noisy) and s[noisy].get("sr_vs_uniform_noisy")),
+                fmt_ci(s.get(noisy) and s[noisy].get("rare_sr")),
+                fmt_ci(s.get(noisy) and s[noisy].get("sr_vs_uniform_noisy")),
             ]
         )
     head = [
@@ -353,7 +360,7 @@ def perception_table(summary: Mapping) -> str:
         "rare SR % noisy",
         "SR - uniform, noisy (paired)",
     ]
-    return _table(head, rows)
+    return md_table(head, rows)
 
 
 def _last(cells: Sequence[Mapping], key: str) -> str:
@@ -371,7 +378,7 @@ def quantizer_table(val_summary: Mapping, cells: Iterable[Mapping]) -> str:
             v,
             q,
             _seeds(s.get(v)),
-            *(_fmt(s.get(v) and s[v].get(k)) for k in ("sr", "ds", "rare_sr", "sr_vs_uniform")),
+            *(fmt_ci(s.get(v) and s[v].get(k)) for k in ("sr", "ds", "rare_sr", "sr_vs_uniform")),
             _last(groups.get(v, []), "clusters_used"),
             _last(groups.get(v, []), "stage1_perplexity"),
             _last(groups.get(v, []), "buffer_cluster_entropy"),
@@ -390,7 +397,7 @@ def quantizer_table(val_summary: Mapping, cells: Iterable[Mapping]) -> str:
         "perplexity (stage I)",
         "buffer cluster entropy [nats]",
     ]
-    return _table(head, rows)
+    return md_table(head, rows)
 
 
 CLUSTERS_SUMMARY = Path("clusters") / "summary.json"  # results/clusters/summary.json
@@ -422,7 +429,7 @@ def designs_table(designs: Mapping, val_summary: Mapping, cells: Iterable[Mappin
     for name, d in designs.get("designs", {}).items():
         mark = " (chosen)" if name == designs.get("chosen") else ""
         vs_caps = (
-            _paired(groups[name], groups["caps"], "val", "sr")
+            paired_ci(groups[name], groups["caps"], "val", "sr")
             if name in groups and "caps" in groups and name != "caps"
             else None
         )
@@ -437,9 +444,9 @@ def designs_table(designs: Mapping, val_summary: Mapping, cells: Iterable[Mappin
                 f"{100 * d['rare_in_rare_majority']:.1f}",
                 f"{d['nmi_oracle']:.3f}",
                 _seeds(s.get(name)),
-                _fmt(s.get(name) and s[name]["sr"]),
-                _fmt(vs_caps),
-                _fmt(s.get(name) and s[name].get("sr_vs_uniform")),
+                fmt_ci(s.get(name) and s[name]["sr"]),
+                fmt_ci(vs_caps),
+                fmt_ci(s.get(name) and s[name].get("sr_vs_uniform")),
             ]
         )
     head = [
@@ -456,7 +463,7 @@ def designs_table(designs: Mapping, val_summary: Mapping, cells: Iterable[Mappin
         "SR - caps (paired)",
         "SR - uniform (paired)",
     ]
-    return _table(head, rows)
+    return md_table(head, rows)
 
 
 def load_composition(results_dir: str | Path, preset: str) -> dict[str, dict]:
@@ -483,7 +490,7 @@ def capture_table(val_summary: Mapping, cells: Iterable[Mapping], composition: M
             return "–" if not vals else format(float(np.mean(vals)), fmt)
 
         paired = (
-            _paired(groups[v], groups[plain], "val", "sr")
+            paired_ci(groups[v], groups[plain], "val", "sr")
             if plain and v in groups and plain in groups
             else None
         )
@@ -496,8 +503,8 @@ def capture_table(val_summary: Mapping, cells: Iterable[Mapping], composition: M
                 mean("rare_share"),
                 mean("critical_share"),
                 mean("cluster_entropy"),
-                *(_fmt(s.get(v) and s[v].get(k)) for k in ("sr", "ds", "rare_sr")),
-                _fmt(paired),
+                *(fmt_ci(s.get(v) and s[v].get(k)) for k in ("sr", "ds", "rare_sr")),
+                fmt_ci(paired),
             ]
         )
     head = [
@@ -513,7 +520,7 @@ def capture_table(val_summary: Mapping, cells: Iterable[Mapping], composition: M
         "rare SR % (val)",
         "SR - plain capture (paired)",
     ]
-    return _table(head, rows)
+    return md_table(head, rows)
 
 
 def drawn_table(cells: Iterable[Mapping]) -> str:
@@ -550,13 +557,13 @@ def drawn_table(cells: Iterable[Mapping]) -> str:
         "largest cluster share",
         "codebook perplexity",
     ]
-    return _table(head, rows)
+    return md_table(head, rows)
 
 
 # ----------------------------------------------------------------------------- plots
 
 
-def _savefig(fig, path: Path) -> None:
+def save_figure(fig, path: Path) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=100, metadata={"Software": None})  # no version or date: reproducible
 
@@ -590,7 +597,7 @@ def plot_family_sr(summary: Mapping, path: Path) -> None:
         ax.legend(fontsize=7, ncol=3)
     ax.set_title(f"{summary['suite']}: success rate per family")
     fig.tight_layout()
-    _savefig(fig, path)
+    save_figure(fig, path)
     plt.close(fig)
 
 
@@ -620,7 +627,7 @@ def _curve_table(curves: Mapping) -> str:
         + [f"{np.mean(pts[d]):.1f}" if d in pts else "–" for d in draws]
         for v, pts in sorted(curves.items())
     ]
-    return _table(["variant", "seeds", *(f"{d:,} draws" for d in draws)], rows) if rows else ""
+    return md_table(["variant", "seeds", *(f"{d:,} draws" for d in draws)], rows) if rows else ""
 
 
 def plot_learning_curve(
@@ -668,7 +675,7 @@ def plot_learning_curve(
     if ax.get_legend_handles_labels()[0]:
         ax.legend(fontsize=7)
     fig.tight_layout()
-    _savefig(fig, path)
+    save_figure(fig, path)
     plt.close(fig)
 
 
@@ -715,13 +722,13 @@ def summarize_curve(cells: Iterable[Mapping]) -> dict | None:
                 "steps": n,
                 "draws": n * batch,
                 "seeds": [c["cell"]["seed"] for c in group],
-                "sr": _ci(at[n], "val", "sr"),
-                "rare_sr": _ci(at[n], "val", "sr", lambda r: r["family"] in RARE_FAMILIES),
+                "sr": cells_ci(at[n], "val", "sr"),
+                "rare_sr": cells_ci(at[n], "val", "sr", lambda r: r["family"] in RARE_FAMILIES),
             }
             for n in common
         ]
         for i, n in enumerate(common):
-            later = [_paired(at[m], at[n], "val", "sr") for m in common[i + 1 :]]
+            later = [paired_ci(at[m], at[n], "val", "sr") for m in common[i + 1 :]]
             if all(d is None or d[1] <= 0 for d in later):
                 plateau[variant] = n * batch
                 break
@@ -732,7 +739,7 @@ def summarize_curve(cells: Iterable[Mapping]) -> dict | None:
             for p in pts:
                 b = points[base].get(p["steps"])
                 p["sr_vs_uniform"] = (
-                    None if b is None else _paired(points[variant][p["steps"]], b, "val", "sr")
+                    None if b is None else paired_ci(points[variant][p["steps"]], b, "val", "sr")
                 )
     return {
         "suite": "val",
@@ -752,19 +759,19 @@ def curve_table(curve: Mapping) -> str:
         by = {p["draws"]: p for p in pts}
         rows.append(
             [LABELS.get(v, v), _seeds(pts[0])]
-            + [_fmt(by[d]["sr"]) if d in by else "–" for d in draws]
+            + [fmt_ci(by[d]["sr"]) if d in by else "–" for d in draws]
             + [f"{curve['plateau'][v]:,}" + ("" if curve["plateau_reached"][v] else " (last)")]
         )
         if any("sr_vs_uniform" in p for p in pts):
             rows.append(
                 [f"{LABELS.get(v, v)} - uniform, paired", _seeds(pts[0])]
-                + [_fmt(by[d].get("sr_vs_uniform")) if d in by else "–" for d in draws]
+                + [fmt_ci(by[d].get("sr_vs_uniform")) if d in by else "–" for d in draws]
                 + [""]
             )
-    return _table(["variant", "seeds", *(f"{d:,} draws" for d in draws), "plateau"], rows)
+    return md_table(["variant", "seeds", *(f"{d:,} draws" for d in draws), "plateau"], rows)
 
 
-def _dump(obj) -> str:
+def json_text(obj) -> str:
     return json.dumps(obj, indent=1, sort_keys=True, allow_nan=False, default=str) + "\n"
 
 
@@ -933,7 +940,7 @@ def write_report(
         summary["curve"] = curve
     out = Path(results_dir) / preset / SUMMARY_FILE
     out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(_dump(summary))
+    out.write_text(json_text(summary))
     return bench
 
 

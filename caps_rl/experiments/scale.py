@@ -18,13 +18,13 @@ from pathlib import Path
 from caps_rl.experiments.report import (
     LABELS,
     SUMMARY_FILE,
-    _ci,
-    _dump,
-    _fmt,
-    _paired,
-    _savefig,
-    _table,
+    cells_ci,
+    fmt_ci,
+    json_text,
     load_cells,
+    md_table,
+    paired_ci,
+    save_figure,
     summarize,
     table1,
     table2,
@@ -161,9 +161,9 @@ def dagger_summary(results_dir: str | Path, loaded: Mapping | None = None) -> di
                         sum(c["history"][-1]["buffer"] for c in dagger) / len(dagger)
                     ),
                     "bc_samples": bc[0]["dataset"]["samples"],
-                    "dagger_sr": _ci(dagger, SUITE, "sr"),
-                    "bc_sr": _ci(bc, SUITE, "sr"),
-                    "dagger_vs_bc": _paired(dagger, bc, SUITE, "sr"),
+                    "dagger_sr": cells_ci(dagger, SUITE, "sr"),
+                    "bc_sr": cells_ci(bc, SUITE, "sr"),
+                    "dagger_vs_bc": paired_ci(dagger, bc, SUITE, "sr"),
                 }
             if rows:
                 out[str(episodes)] = {
@@ -189,14 +189,14 @@ def dagger_table(dagger: Mapping) -> str:
             f"{int(e):,}",
             LABELS.get(name, name),
             str(len(r["seeds"])),
-            f"`{d['continual']}`: {r['dagger_samples']:,} / {_fmt(r['dagger_sr'])}",
-            f"`{d['offline']}`: {r['bc_samples']:,} / {_fmt(r['bc_sr'])}",
-            _fmt(r["dagger_vs_bc"]),
+            f"`{d['continual']}`: {r['dagger_samples']:,} / {fmt_ci(r['dagger_sr'])}",
+            f"`{d['offline']}`: {r['bc_samples']:,} / {fmt_ci(r['bc_sr'])}",
+            fmt_ci(r["dagger_vs_bc"]),
         ]
         for e, d in dagger.items()
         for name, r in d["samplers"].items()
     ]
-    return _table(head, rows)
+    return md_table(head, rows)
 
 
 def _order(names: set[str]) -> list[str]:
@@ -231,9 +231,9 @@ def scale_table(summary: Mapping) -> str:
             cols = []
             for s in sizes.values():
                 e = s["samplers"].get(name)
-                cols.append("–" if e is None else f"{_fmt(e.get(key))} ({len(e['seeds'])})")
+                cols.append("–" if e is None else f"{fmt_ci(e.get(key))} ({len(e['seeds'])})")
             rows.append([LABELS.get(name, name), words, *cols])
-    return _table(head, rows)
+    return md_table(head, rows)
 
 
 def plot_scale(summary: Mapping, path: Path) -> None:
@@ -276,7 +276,7 @@ def plot_scale(summary: Mapping, path: Path) -> None:
             ax.legend(fontsize=7)
     axes[0].set_ylabel("SR %")
     fig.tight_layout()
-    _savefig(fig, path)
+    save_figure(fig, path)
     plt.close(fig)
 
 
@@ -309,7 +309,7 @@ def drawn_at_size(cells: Sequence[Mapping]) -> str:
         [LABELS.get(v, v), *(mean(k, recs) for k, _ in DRAWN_COLUMNS)]
         for v, recs in ((v, groups[v]) for v in _order(set(groups)))
     ]
-    return _table(["sampler", *(h for _, h in DRAWN_COLUMNS)], rows)
+    return md_table(["sampler", *(h for _, h in DRAWN_COLUMNS)], rows)
 
 
 def _largest_bench(loaded: Mapping) -> tuple[str, list[dict]] | None:
@@ -330,7 +330,7 @@ def write_scale(results_dir: str | Path, docs: str | Path) -> list[str]:
         return []
     out = Path(results_dir) / SCALE_DIR / SUMMARY_FILE
     out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(_dump(summary))
+    out.write_text(json_text(summary))
     png = Path(docs).with_name("scale_val_sr.png")
     plot_scale(summary, png)
     lines = [
