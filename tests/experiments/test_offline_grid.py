@@ -53,6 +53,31 @@ def dataset(tmp_path_factory) -> Path:
     return out
 
 
+def _cell(
+    root: Path,
+    data: Path,
+    name: str,
+    *overrides: str,
+    print_fn=lambda *_: None,
+    stage1_from=(),
+) -> dict:
+    """An offline smoke cell trained in this process into ``root / name`` (caps unless an override
+    names another sampler); `train_offline_cell` is looked up at each call, so a test's monkeypatch
+    of offline_cell's module names takes effect."""
+    from caps_rl.experiments import offline_cell
+
+    cfg = compose_train_config(
+        [
+            "preset=offline_smoke",
+            f"offline.dataset={data}",
+            "sampler.name=caps",
+            f"run_dir={root / name}",
+            *overrides,
+        ]
+    )
+    return offline_cell.train_offline_cell(cfg, print_fn=print_fn, stage1_from=stage1_from)
+
+
 def _weights(path: Path) -> dict:
     return torch.load(path, weights_only=True)["planner"]
 
@@ -115,19 +140,10 @@ def test_offline_cell_errors_name_the_key(tmp_path, dataset):
 def test_snapshot_after_n_steps_is_the_n_step_cell(tmp_path, dataset):
     """The learning curve's premise: the planner saved after n of N stage II steps is, bit for bit,
     the planner of the same cell trained n steps (constant learning rate, the same draws)."""
-    from caps_rl.experiments.offline_cell import snapshot_name, train_offline_cell
+    from caps_rl.experiments.offline_cell import snapshot_name
 
     def cell(name: str, *overrides: str) -> dict:
-        cfg = compose_train_config(
-            [
-                "preset=offline_smoke",
-                f"offline.dataset={dataset}",
-                "sampler.name=caps",
-                f"run_dir={tmp_path / name}",
-                *overrides,
-            ]
-        )
-        return train_offline_cell(cfg, print_fn=lambda *_: None)
+        return _cell(tmp_path, dataset, name, *overrides)
 
     long = cell("long", "stage2.steps=5", "offline.snapshots=[2,3]")
     short = cell("short", "stage2.steps=2")
@@ -148,19 +164,10 @@ def test_a_cell_copies_the_same_stage1_fit_from_another_and_equals_its_own(tmp_p
     that cell, each copies its fit instead of fitting again, and trains the planner its own fit
     gives, weight for weight. Another seed or stage I budget, or a cell without ids for this
     dataset, is not a donor."""
-    from caps_rl.experiments.offline_cell import find_stage1, stage1_key, train_offline_cell
+    from caps_rl.experiments.offline_cell import find_stage1, stage1_key
 
     def cell(name: str, *overrides: str, donors=()) -> dict:
-        cfg = compose_train_config(
-            [
-                "preset=offline_smoke",
-                f"offline.dataset={dataset}",
-                "sampler.name=caps",
-                f"run_dir={tmp_path / name}",
-                *overrides,
-            ]
-        )
-        return train_offline_cell(cfg, print_fn=lambda *_: None, stage1_from=donors)
+        return _cell(tmp_path, dataset, name, *overrides, stage1_from=donors)
 
     base = cell("caps")
     donors = [tmp_path / "caps", tmp_path / "missing"]
@@ -199,18 +206,10 @@ def test_a_cell_stopped_mid_stage1_continues_from_its_progress_checkpoint(
     from caps_rl.experiments import offline_cell
 
     def cell(name: str, *overrides: str) -> tuple[dict, list[str]]:
-        cfg = compose_train_config(
-            [
-                "preset=offline_smoke",
-                f"offline.dataset={dataset}",
-                "sampler.name=caps",
-                "stage1.steps=6",
-                f"run_dir={tmp_path / name}",
-                *overrides,
-            ]
-        )
         said: list[str] = []
-        return offline_cell.train_offline_cell(cfg, print_fn=said.append), said
+        return _cell(
+            tmp_path, dataset, name, "stage1.steps=6", *overrides, print_fn=said.append
+        ), said
 
     whole, _ = cell("whole", "offline.stage1_save_every=0")
     write = offline_cell._write_atomic
@@ -317,15 +316,7 @@ def test_a_cell_on_the_dataset_view_trains_as_on_its_own_copy(
     from caps_rl.experiments import offline_cell
 
     def cell(name: str) -> dict:
-        cfg = compose_train_config(
-            [
-                "preset=offline_smoke",
-                f"offline.dataset={dataset}",
-                f"sampler.name={sampler}",
-                f"run_dir={tmp_path / name}",
-            ]
-        )
-        return offline_cell.train_offline_cell(cfg, print_fn=lambda *_: None)
+        return _cell(tmp_path, dataset, name, f"sampler.name={sampler}")
 
     viewed = cell("view")
 
