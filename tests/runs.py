@@ -3,11 +3,16 @@ script is run, and what two runs are compared on."""
 
 from __future__ import annotations
 
+import atexit
+import concurrent.futures
 import json
 import math
 import os
+import shutil
 import subprocess
 import sys
+import tempfile
+import threading
 import time
 from pathlib import Path
 
@@ -99,14 +104,10 @@ def script_env(**extra: str) -> dict:
 
 
 def run_script(run_dir: Path, *args: str, timeout: float = 600) -> subprocess.CompletedProcess:
-    """scripts/continual_train.py on the TINY budget, to its end."""
-    return subprocess.run(
-        [sys.executable, str(SCRIPT), f"run_dir={run_dir}", *TINY, *args],
-        capture_output=True,
-        text=True,
-        timeout=timeout,
-        env=script_env(),
-        cwd=run_dir.parent,
+    """scripts/continual_train.py on the TINY budget, to its end (forked from this test process's
+    warm interpreter, `shared_scripts`)."""
+    return shared_scripts().run(
+        SCRIPT, f"run_dir={run_dir}", *TINY, *args, cwd=run_dir.parent, timeout=timeout
     )
 
 
@@ -114,14 +115,7 @@ def run_tool(
     script: str, *args: str, cwd: Path = ROOT, timeout: float = 600, **env: str
 ) -> subprocess.CompletedProcess:
     """``python scripts/<script> args...`` to its end, output captured; ``env`` adds variables."""
-    return subprocess.run(
-        [sys.executable, str(ROOT / "scripts" / script), *args],
-        capture_output=True,
-        text=True,
-        timeout=timeout,
-        env=script_env(**env),
-        cwd=cwd,
-    )
+    return shared_scripts().run(script, *args, cwd=cwd, timeout=timeout, **env)
 
 
 def _strip_wall(obj):
@@ -185,17 +179,10 @@ def differences(a, b, where: str = "") -> list[str]:
     return [] if a == b else [f"{where}: {a!r} against {b!r}"]
 
 
-def start_script(args: list[str], cwd: Path, *, merge_stderr: bool = True) -> subprocess.Popen:
-    """A script in a session of its own (its process group: trainer, workers), stdout as text."""
-    return subprocess.Popen(
-        [sys.executable, *args],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.STDOUT if merge_stderr else subprocess.PIPE,
-        text=True,
-        env=script_env(),
-        cwd=cwd,
-        start_new_session=True,
-    )
+def start_script(args: list[str], cwd: Path, *, merge_stderr: bool = True) -> WarmProcess:
+    """``python *args``: a script in a session of its own (its process group: trainer, workers),
+    stdout as text while it runs (forked from `shared_scripts`)."""
+    return shared_scripts().start(*args, cwd=cwd, merge_stderr=merge_stderr)
 
 
 def read_until(proc: subprocess.Popen, prefix: str, timeout: float = 600) -> list[str]:
@@ -210,60 +197,85 @@ def read_until(proc: subprocess.Popen, prefix: str, timeout: float = 600) -> lis
     raise AssertionError(f"the run ended before {prefix!r}:\n" + "".join(seen[-30:]))
 
 
-# --- many short script runs: forked from one warm interpreter --------------------------------------
+# --- many script runs: forked from one warm interpreter -------------------------------------------
 
 _WARM = r"""
-import atexit, json, os, runpy, signal, sys, traceback
-import hydra, omegaconf, tensordict, torch, torchrl  # what every script start pays for (about 6 s)
+import atexit, json, os, runpy, signal, sys, threading, traceback
+import hydra, numpy, omegaconf, tensordict, torch, torchrl  # what every script start pays (about 6 s)
 import caps_rl.eval.report, caps_rl.sim.scenarios, caps_rl.train.offline, caps_rl.train.trainer
 print(json.dumps({"ready": True}), flush=True)
+
+
+def child(req):
+    # `python SCRIPT ARGS` from here on; a started run ("start") gets a session of its own (its
+    # process group: the script, its workers) and writes to the caller's FIFOs, opened first
+    if req["start"]:
+        os.setsid()
+    signal.alarm(req["timeout"])  # a run that hangs is killed (SIGALRM)
+    out = os.open(req["stdout"], os.O_WRONLY | os.O_CREAT | os.O_TRUNC)
+    err = out if req["stderr"] is None else os.open(req["stderr"], os.O_WRONLY | os.O_CREAT | os.O_TRUNC)
+    os.dup2(out, 1)
+    os.dup2(err, 2)
+    os.dup2(os.open(os.devnull, os.O_RDONLY), 0)
+    os.chdir(req["cwd"])
+    os.environ.clear()
+    os.environ.update(req["env"])
+    numpy.random.seed()  # a fresh interpreter's global numpy state is its own, not the server's
+    sys.argv = [req["script"], *req["args"]]
+    sys.path[0] = os.path.dirname(req["script"])
+    code, interrupted = 0, False
+    try:
+        runpy.run_path(req["script"], run_name="__main__")
+    except SystemExit as exc:  # as the interpreter does at exit
+        if exc.code is None or isinstance(exc.code, int):
+            code = exc.code or 0
+        else:
+            print(exc.code, file=sys.stderr)
+            code = 1
+    except KeyboardInterrupt:
+        traceback.print_exc()
+        interrupted = True
+    except BaseException:
+        traceback.print_exc()
+        code = 1
+    try:  # what the interpreter runs at exit: join the threads left, then the exit functions
+        threading._shutdown()
+        atexit._run_exitfuncs()
+    finally:
+        sys.stdout.flush()
+        sys.stderr.flush()
+        if interrupted:  # an uncaught KeyboardInterrupt ends the interpreter by SIGINT itself
+            signal.signal(signal.SIGINT, signal.SIG_DFL)
+            os.kill(os.getpid(), signal.SIGINT)
+        os._exit(code)
+
+
 for line in sys.stdin:
     req = json.loads(line)
     pid = os.fork()
-    if pid == 0:  # the child: `python SCRIPT ARGS` from here on
-        signal.alarm(req["timeout"])  # a run that hangs is killed (SIGALRM)
-        for fd, name in ((1, "stdout"), (2, "stderr")):
-            os.dup2(os.open(req[name], os.O_WRONLY | os.O_CREAT | os.O_TRUNC), fd)
-        os.dup2(os.open(os.devnull, os.O_RDONLY), 0)
-        os.chdir(req["cwd"])
-        os.environ.clear()
-        os.environ.update(req["env"])
-        sys.argv = [req["script"], *req["args"]]
-        sys.path[0] = os.path.dirname(req["script"])
-        code = 0
+    if pid == 0:
         try:
-            runpy.run_path(req["script"], run_name="__main__")
-        except SystemExit as exc:  # as the interpreter does at exit
-            if exc.code is None or isinstance(exc.code, int):
-                code = exc.code or 0
-            else:
-                print(exc.code, file=sys.stderr)
-                code = 1
-        except BaseException:
+            child(req)  # ends the process itself
+        except BaseException:  # its set-up failed (a missing cwd): never back into this loop
             traceback.print_exc()
-            code = 1
-        try:
-            atexit._run_exitfuncs()  # what the interpreter runs at exit (multiprocessing's cleanup)
-        finally:
-            sys.stdout.flush()
-            sys.stderr.flush()
-            os._exit(code)
+        os._exit(1)
+    if req["start"]:
+        print(json.dumps({"pid": pid}), flush=True)
     _, status = os.waitpid(pid, 0)
     print(json.dumps({"returncode": os.waitstatus_to_exitcode(status)}), flush=True)
 """
 
 
 class WarmScripts:
-    """Runs scripts like `run_script`, each in a process of its own forked from one interpreter that
-    has already imported torch, tensordict, TorchRL, Hydra and caps_rl: the script file runs as
-    ``__main__`` with its own argv, cwd, environment, stdout/stderr and exit status, without paying
-    the imports again. For many short runs (the bad-file table); runs are one at a time."""
+    """Runs scripts like `run_script` / `start_script`, each in a process of its own forked from one
+    interpreter that has already imported torch, tensordict, TorchRL, Hydra and caps_rl: the script
+    file runs as ``__main__`` with its own argv, cwd, environment, stdout/stderr, global numpy
+    state and exit status (an uncaught KeyboardInterrupt and a signal end it as they end an
+    interpreter), without paying the imports again. Runs are one at a time. Runs of one server
+    share its string-hash seed: two runs a test compares for equality come from two servers, as two
+    fresh interpreters would differ in it."""
 
     def __init__(self) -> None:
-        import json
-        import threading
-
-        self._json = json
         self._lock = threading.Lock()
         self._proc = subprocess.Popen(
             [sys.executable, "-c", _WARM],
@@ -273,37 +285,156 @@ class WarmScripts:
             env=script_env(),
             cwd=ROOT,
         )
-        ready = self._proc.stdout.readline()
-        if '"ready"' not in ready:
-            self.close()
-            raise RuntimeError(f"the warm interpreter did not start: {ready!r}")
+        self._ready = False  # read at the first request: servers made together import together
 
-    def run(
-        self, script: str | Path, *args: str, cwd: Path, logs: Path, timeout: int = 600, **env: str
-    ) -> subprocess.CompletedProcess:
-        """`python scripts/<script> args` in ``cwd``; its output files go to ``logs`` (a folder)."""
-        logs.mkdir(parents=True, exist_ok=True)
+    def _request(self, script: str | Path, args, cwd: Path, timeout: float, env: dict, io: dict):
+        """Send one run: ``io`` says how ("start") and where its output goes."""
+        if not self._ready:
+            ready = self._proc.stdout.readline()
+            if '"ready"' not in ready:
+                self.close()
+                raise RuntimeError(f"the warm interpreter did not start: {ready!r}")
+            self._ready = True
+        path = Path(script) if Path(script).is_absolute() else ROOT / "scripts" / script
         req = {
-            "script": str(ROOT / "scripts" / script),
-            "args": list(args),
+            "script": str(path),
+            "args": [str(a) for a in args],
             "cwd": str(cwd),
             "env": script_env(**env),
-            "stdout": str(logs / "stdout"),
-            "stderr": str(logs / "stderr"),
             "timeout": int(timeout),
+            **io,
         }
-        with self._lock:
-            self._proc.stdin.write(self._json.dumps(req) + "\n")
-            self._proc.stdin.flush()
-            reply = self._json.loads(self._proc.stdout.readline())
-        return subprocess.CompletedProcess(
-            [sys.executable, req["script"], *args],
-            reply["returncode"],
-            (logs / "stdout").read_text(),
-            (logs / "stderr").read_text(),
-        )
+        self._proc.stdin.write(json.dumps(req) + "\n")
+        self._proc.stdin.flush()
+        return req
+
+    def _reply(self) -> dict:
+        line = self._proc.stdout.readline()
+        if not line:
+            raise RuntimeError("the warm interpreter ended")
+        return json.loads(line)
+
+    def run(
+        self,
+        script: str | Path,
+        *args: str,
+        cwd: Path,
+        logs: Path | None = None,
+        timeout: float = 600,
+        **env: str,
+    ) -> subprocess.CompletedProcess:
+        """`python scripts/<script> args` (or an absolute script path) in ``cwd``, to its end; its
+        output files go to ``logs`` (a folder; a temporary one when None)."""
+        folder = Path(tempfile.mkdtemp(prefix="warm-run-")) if logs is None else logs
+        folder.mkdir(parents=True, exist_ok=True)
+        try:
+            with self._lock:
+                io = {
+                    "start": False,
+                    "stdout": str(folder / "stdout"),
+                    "stderr": str(folder / "stderr"),
+                }
+                req = self._request(script, args, cwd, timeout, env, io)
+                reply = self._reply()
+            return subprocess.CompletedProcess(
+                [sys.executable, req["script"], *args],
+                reply["returncode"],
+                (folder / "stdout").read_text(),
+                (folder / "stderr").read_text(),
+            )
+        finally:
+            if logs is None:
+                shutil.rmtree(folder, ignore_errors=True)
+
+    def start(
+        self,
+        script: str | Path,
+        *args: str,
+        cwd: Path,
+        merge_stderr: bool = True,
+        timeout: float = 900,
+        **env: str,
+    ) -> WarmProcess:
+        """Like `subprocess.Popen` in `start_new_session`: the script in a session of its own, its
+        stdout (and stderr) read as text while it runs, through FIFOs (gone once both ends are
+        open). The server is this run's until it has ended."""
+        folder = Path(tempfile.mkdtemp(prefix="warm-start-"))
+        names = [folder / "stdout"] + ([] if merge_stderr else [folder / "stderr"])
+        for f in names:
+            os.mkfifo(f)
+        self._lock.acquire()
+        try:
+            err = None if merge_stderr else str(names[1])
+            io = {"start": True, "stdout": str(names[0]), "stderr": err}
+            req = self._request(script, args, cwd, timeout, env, io)
+            pid = self._reply()["pid"]
+            streams = [open(f) for f in names]  # the child opens them for writing in this order
+        except BaseException:
+            self._lock.release()
+            raise
+        finally:
+            shutil.rmtree(folder, ignore_errors=True)
+        return WarmProcess(self, [sys.executable, req["script"], *args], pid, streams)
+
+    def _ended(self) -> int:
+        """The exit status of the started run (blocks until it ends); the server is free again."""
+        try:
+            return self._reply()["returncode"]
+        finally:
+            self._lock.release()
 
     def close(self) -> None:
         if self._proc.poll() is None:
             self._proc.stdin.close()
             self._proc.wait(timeout=60)
+
+
+_SHARED: list[WarmScripts] = []
+
+
+def shared_scripts() -> WarmScripts:
+    """This test process's warm interpreter, made at its first use and ended with the process:
+    `run_script`, `run_tool` and `start_script` fork their runs from it."""
+    if not _SHARED:
+        _SHARED.append(WarmScripts())
+        atexit.register(_SHARED[0].close)
+    return _SHARED[0]
+
+
+class WarmProcess:
+    """The `subprocess.Popen` face of a run `WarmScripts.start` began: ``pid`` (its process group),
+    ``stdout`` / ``stderr`` text streams, ``poll``, ``wait`` and ``communicate``."""
+
+    def __init__(self, server: WarmScripts, args: list[str], pid: int, streams: list) -> None:
+        self.args = args
+        self.pid = pid
+        self.stdout = streams[0]
+        self.stderr = streams[1] if len(streams) > 1 else None
+        self.returncode: int | None = None
+        self._done = threading.Event()
+
+        def watch() -> None:
+            self.returncode = server._ended()
+            self._done.set()
+
+        threading.Thread(target=watch, daemon=True).start()
+
+    def poll(self) -> int | None:
+        return self.returncode if self._done.is_set() else None
+
+    def wait(self, timeout: float | None = None) -> int:
+        if not self._done.wait(timeout):
+            raise subprocess.TimeoutExpired(self.args, timeout)
+        return self.returncode
+
+    def communicate(self, timeout: float | None = None) -> tuple[str, str | None]:
+        """The rest of stdout and stderr, read together (neither pipe can fill and stall the run),
+        once the run has ended."""
+        streams = [s for s in (self.stdout, self.stderr) if s is not None]
+        with concurrent.futures.ThreadPoolExecutor(len(streams)) as pool:
+            texts = [pool.submit(s.read) for s in streams]
+            self.wait(timeout)
+            out = [t.result(timeout=timeout) for t in texts]
+        for s in streams:
+            s.close()
+        return out[0], (out[1] if self.stderr is not None else None)

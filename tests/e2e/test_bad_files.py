@@ -23,7 +23,7 @@ from pathlib import Path
 import pytest
 import torch
 from code_running import RunsCode
-from runs import COLLECT, OFFLINE_TINY, TINY, WarmScripts, run_script, run_tool
+from runs import COLLECT, OFFLINE_TINY, TINY, WarmScripts, run_script, run_tool, shared_scripts
 
 from caps_rl.checkpoint import load_tensordict
 
@@ -281,10 +281,8 @@ def _run_case(case: Case, sources: dict[str, Path], work: Path, warm: WarmScript
 
 
 @pytest.fixture(scope="module")
-def warm():
-    scripts = WarmScripts()
-    yield scripts
-    scripts.close()
+def warm() -> WarmScripts:
+    return shared_scripts()
 
 
 @pytest.mark.parametrize("case", CASES, ids=[c.id for c in CASES])

@@ -16,7 +16,7 @@ from pathlib import Path
 
 import pytest
 import torch
-from runs import ROOT, SCRIPT, TINY, read_until, run_script, script_env, start_script
+from runs import SCRIPT, TINY, read_until, run_script, run_tool, start_script
 
 from caps_rl.checkpoint import load_checkpoint, load_tensordict
 from caps_rl.run.seeding import EPISODE_STRIDE, round_specs
@@ -152,18 +152,8 @@ def test_tiny_run_prints_summary_and_logs_wandb_offline(tmp_path):
     from caps_rl.run.state import load_state
 
     html_file = run_dir.parent / "clusters.html"
-    res = subprocess.run(
-        [
-            sys.executable,
-            str(ROOT / "scripts" / "clusters.py"),
-            f"run_dir={run_dir}",
-            f"output={html_file}",
-            "examples=2",
-        ],
-        capture_output=True,
-        text=True,
-        timeout=300,
-        env=script_env(),
+    res = run_tool(
+        "clusters.py", f"run_dir={run_dir}", f"output={html_file}", "examples=2", timeout=300
     )
     assert res.returncode == 0, res.stderr[-3000:]
     st = load_state(str(run_dir / "checkpoints" / "round_0001"))

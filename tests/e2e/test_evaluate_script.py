@@ -1,30 +1,16 @@
-"""scripts/evaluate.py end to end (subprocess): results JSON, worker determinism, bad input."""
+"""scripts/evaluate.py end to end (its own process): results JSON, worker determinism, bad input."""
 
 from __future__ import annotations
 
 import json
 import os
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
-from runs import WarmScripts
+from runs import WarmScripts, run_tool, shared_scripts
 
 ROOT = Path(__file__).resolve().parents[2]
 SCRIPT = ROOT / "scripts" / "evaluate.py"
-
-
-def run_script(*args: str, timeout: float = 300) -> subprocess.CompletedProcess:
-    env = {**os.environ, "PYTHONPATH": str(ROOT)}
-    return subprocess.run(
-        [sys.executable, str(SCRIPT), *args],
-        cwd=ROOT,
-        env=env,
-        capture_output=True,
-        text=True,
-        timeout=timeout,
-    )
 
 
 @pytest.mark.slow
@@ -33,8 +19,14 @@ def test_evaluate_two_scenarios_json_and_worker_determinism(tmp_path):
     from caps_rl.eval.report import select_specs
 
     out = tmp_path / "results.json"
-    proc = run_script(
-        "policy=expert", "suite=quick", "limit=2", "workers=2", f"output={out}", "progress=false"
+    proc = run_tool(
+        "evaluate.py",
+        "policy=expert",
+        "suite=quick",
+        "limit=2",
+        "workers=2",
+        f"output={out}",
+        "progress=false",
     )
     assert proc.returncode == 0, proc.stderr
     assert "overall" in proc.stdout and "DS" in proc.stdout
@@ -69,10 +61,8 @@ def test_evaluate_two_scenarios_json_and_worker_determinism(tmp_path):
 
 
 @pytest.fixture(scope="module")
-def warm():
-    scripts = WarmScripts()
-    yield scripts
-    scripts.close()
+def warm() -> WarmScripts:
+    return shared_scripts()
 
 
 @pytest.mark.parametrize(

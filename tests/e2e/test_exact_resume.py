@@ -22,7 +22,7 @@ import time
 from pathlib import Path
 
 import pytest
-from runs import SCRIPT, differences, fingerprint, read_until, script_env, start_script
+from runs import SCRIPT, WarmScripts, differences, fingerprint, read_until, shared_scripts
 
 QUIET = ["progress=false", "logger.mode=disabled"]
 SMALL = [
@@ -55,20 +55,13 @@ def _command(run_dir: Path, *extra: str) -> list[str]:
     return [sys.executable, str(SCRIPT), f"run_dir={run_dir}", *QUIET, *SMALL, *extra]
 
 
-def run_to_end(run_dir: Path, *extra: str) -> subprocess.CompletedProcess:
-    res = subprocess.run(
-        _command(run_dir, *extra),
-        capture_output=True,
-        text=True,
-        timeout=KILL_TIMEOUT_S,
-        env=script_env(),
-        cwd=run_dir.parent,
-    )
+def run_to_end(warm: WarmScripts, run_dir: Path, *extra: str) -> subprocess.CompletedProcess:
+    res = warm.run(*_command(run_dir, *extra)[1:], cwd=run_dir.parent, timeout=KILL_TIMEOUT_S)
     assert res.returncode == 0, res.stdout[-2000:] + res.stderr[-3000:]
     return res
 
 
-def run_and_kill(run_dir: Path, at: str) -> list[str]:
+def run_and_kill(warm: WarmScripts, run_dir: Path, at: str) -> list[str]:
     """Start the SMALL run and SIGKILL its process group at `at` in round 1:
     "collect" (a few seconds into its collection), "stage2" (its start) or "after_checkpoint"
     (as soon as round 1's checkpoint is committed)."""
@@ -77,7 +70,11 @@ def run_and_kill(run_dir: Path, at: str) -> list[str]:
         "stage2": "[round 1] stage2",
         "after_checkpoint": "[round 1] checkpoint",
     }[at]
-    proc = start_script(_command(run_dir)[1:], run_dir.parent)
+    proc = warm.start(
+        *_command(run_dir)[1:],
+        cwd=run_dir.parent,
+        timeout=KILL_TIMEOUT_S,
+    )
     try:
         deadline = time.monotonic() + KILL_TIMEOUT_S
         seen = read_until(proc, trigger, KILL_TIMEOUT_S)
@@ -106,22 +103,28 @@ def test_a_run_killed_in_collection_in_stage2_and_after_a_checkpoint_equals_the_
     is committed; the last resume runs to the end. Every kill point is a resume from another state
     (round 0's checkpoint with a live buffer half filled by round 1 / with all of round 1's samples
     / round 1's checkpoint), and the end must equal, in every field, the uninterrupted run made
-    with one collection worker and one eval worker (in this process). So one comparison shows both
+    with one collection worker and one eval worker. So one comparison shows both
     that a resume is exact and that what a run produces does not depend on timing or on how many
     workers it has: a failure of either shows as a difference (to tell which, run the uninterrupted
     SMALL command with two workers and compare it to both). (Chained in one run dir, and the
     worker check folded into it: separate runs would cost three more SMALL runs for the same
     evidence.)"""
+    # the reference and the killed legs are forked from two warm interpreters (two string-hash
+    # seeds, as two fresh interpreters would have); the second imports while the reference runs
+    warm = WarmScripts()
     reference_dir = tmp_path / "reference" / "run"
     reference_dir.parent.mkdir()
-    run_to_end(reference_dir, "collect.workers=1", "eval.workers=1")
+    run_to_end(shared_scripts(), reference_dir, "collect.workers=1", "eval.workers=1")
     run_dir = tmp_path / "killed" / "run"
     run_dir.parent.mkdir()
-    for at in ("collect", "stage2", "after_checkpoint"):
-        seen = "".join(run_and_kill(run_dir, at))
-        if at != "collect":
-            assert "resuming" in seen and "after round 0" in seen, seen[-2000:]
-    res = run_to_end(run_dir)
+    try:
+        for at in ("collect", "stage2", "after_checkpoint"):
+            seen = "".join(run_and_kill(warm, run_dir, at))
+            if at != "collect":
+                assert "resuming" in seen and "after round 0" in seen, seen[-2000:]
+        res = run_to_end(warm, run_dir)
+    finally:
+        warm.close()
     assert "resuming" in res.stdout and "after round 1" in res.stdout
     diff = differences(fingerprint(reference_dir), fingerprint(run_dir))
     assert not diff, diff[:20]

@@ -20,12 +20,12 @@ import torch
 from runs import (
     SCRIPT,
     TINY,
+    WarmScripts,
     differences,
     fingerprint,
     read_until,
     run_script,
     script_env,
-    start_script,
 )
 
 from caps_rl.run.state import STATE_FILE, is_leftover
@@ -74,12 +74,12 @@ def _complete(run_dir: Path, r: int) -> bool:
 
 
 def _stopped_run(
-    argv: list[str], run_dir: Path, what: str, stop=None
+    warm: WarmScripts, argv: list[str], run_dir: Path, what: str, stop=None
 ) -> subprocess.CompletedProcess:
     """Start the script in a process group of its own, let ``stop(proc)`` stop it (or the driver
     stop itself) and return its (out, err); then no process of the group may be left."""
     run_dir.parent.mkdir(parents=True, exist_ok=True)
-    proc = start_script(argv, run_dir.parent, merge_stderr=False)
+    proc = warm.start(argv[0], *argv[1:], cwd=run_dir.parent, merge_stderr=False)
     try:
         out, err = proc.communicate(timeout=600) if stop is None else stop(proc)
     finally:
@@ -90,12 +90,12 @@ def _stopped_run(
     return subprocess.CompletedProcess(proc.args, proc.returncode, out, err)
 
 
-def _drive(run_dir: Path, phase: str, sig: str) -> subprocess.CompletedProcess:
+def _drive(warm: WarmScripts, run_dir: Path, phase: str, sig: str) -> subprocess.CompletedProcess:
     argv = [str(DRIVER), phase, sig, f"run_dir={run_dir}", *TINY, *RUN]
-    return _stopped_run(argv, run_dir, f"the run stopped in {phase}")
+    return _stopped_run(warm, argv, run_dir, f"the run stopped in {phase}")
 
 
-def _ctrl_c(run_dir: Path) -> subprocess.CompletedProcess:
+def _ctrl_c(warm: WarmScripts, run_dir: Path) -> subprocess.CompletedProcess:
     """Ctrl-C as a terminal sends it: SIGINT to the whole foreground group, the collection workers
     mid-episode."""
 
@@ -109,7 +109,7 @@ def _ctrl_c(run_dir: Path) -> subprocess.CompletedProcess:
         return out, err
 
     argv = [str(SCRIPT), f"run_dir={run_dir}", *TINY, *RUN]
-    return _stopped_run(argv, run_dir, "the Ctrl-C'd run", stop)
+    return _stopped_run(warm, argv, run_dir, "the Ctrl-C'd run", stop)
 
 
 # The stops of one run dir, in this order, each leg the same command as the last: Ctrl-C in round
@@ -118,7 +118,8 @@ def _ctrl_c(run_dir: Path) -> subprocess.CompletedProcess:
 # the first is the rerun of the stop before it: it resumes from round 0's checkpoint (the last leg
 # from the one the killed write left half done) and is stopped again further on; one more rerun
 # ends the run. A stop that lost or corrupted anything carries to that end, which must equal the
-# uninterrupted run (one chained run dir costs about a third of a fresh run per stop).
+# uninterrupted run (one chained run dir costs about a third of a fresh run per stop). The legs are
+# forked from one warm interpreter (`runs.WarmScripts`), the reference is a fresh one.
 LEGS = (
     ("ctrl_c", "INT"),
     ("collect", "TERM"),
@@ -136,14 +137,26 @@ def stopped(tmp_path_factory) -> dict:
     """Every leg's exit, output and what it left on disk, plus the end of the final rerun."""
     run_dir = tmp_path_factory.mktemp("stopped") / "run"
     legs: dict = {}
-    for phase, sig in LEGS:
-        res = _ctrl_c(run_dir) if phase == "ctrl_c" else _drive(run_dir, phase, sig)
-        legs[phase] = {
-            "res": res,
-            "complete": (_complete(run_dir, 0), _complete(run_dir, 1)),
-            "leftovers": _leftovers(run_dir),
-        }
-    legs["end"] = {"res": run_script(run_dir, *RUN), "fingerprint": fingerprint(run_dir)}
+    warm = WarmScripts()
+    try:
+        for phase, sig in LEGS:
+            res = _ctrl_c(warm, run_dir) if phase == "ctrl_c" else _drive(warm, run_dir, phase, sig)
+            legs[phase] = {
+                "res": res,
+                "complete": (_complete(run_dir, 0), _complete(run_dir, 1)),
+                "leftovers": _leftovers(run_dir),
+            }
+        end = warm.run(
+            SCRIPT,
+            f"run_dir={run_dir}",
+            *TINY,
+            *RUN,
+            cwd=run_dir.parent,
+            logs=run_dir.parent / "end",
+        )
+    finally:
+        warm.close()
+    legs["end"] = {"res": end, "fingerprint": fingerprint(run_dir)}
     return legs
 
 
