@@ -234,7 +234,8 @@ def _metric_rows(s: Mapping, variants, keys, paper: Mapping, paper_fmt) -> list[
     ]
 
 
-def table1(summary: Mapping) -> str:
+def table1(summary: Mapping, variants: Sequence[str] = TABLE1) -> str:
+    """The paper's Table I (``variants``: its rows, the paper's by default) and per-family SR."""
     s = summary["samplers"]
     head = [
         "sampler",
@@ -248,7 +249,7 @@ def table1(summary: Mapping) -> str:
     ]
     rows = _metric_rows(
         s,
-        TABLE1,
+        variants,
         ("ds", "sr", "rc", "rare_sr", "sr_vs_uniform"),
         PAPER_TABLE1,
         lambda p: f"{p[0]:.2f} / {p[1]:.2f}",
@@ -262,7 +263,7 @@ def table1(summary: Mapping) -> str:
                 for f in FAMILIES
             ),
         ]
-        for v in TABLE1
+        for v in variants
     ]
     return (
         md_table(head, rows) + "\n\nPer-family success rate (%):\n\n" + md_table(fam_head, fam_rows)

@@ -16,8 +16,10 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 
 from caps_rl.experiments.report import (
+    EXPERT_ROW,
     LABELS,
     SUMMARY_FILE,
+    TABLE1,
     cells_ci,
     fmt_ci,
     json_text,
@@ -35,6 +37,8 @@ SCALE_DIR = "scale"  # results/scale/summary.json
 SCALE_PRESET = re.compile(r"offline_(\d+)")  # a size's grid preset: offline_<episodes>
 HOST_PRESET = "bench"  # whose report (docs/results.md) carries the study
 CURVE_ROWS = ("uniform", "caps", "caps_oracle", "caps_deferred")  # plotted; others only tabulated
+# Table I at the largest size: the paper's rows, then the oracle's and the deferred re-weighting's
+SCALE_TABLE1 = (*TABLE1, "caps_oracle", "caps_deferred")
 DAGGER_ROWS = ("uniform", "caps")  # DAgger against behaviour cloning: these samplers
 SUITE = "val"  # the curve is measured on val; Tables I and II at scale on bench220
 
@@ -87,7 +91,13 @@ def scale_summary(results_dir: str | Path, loaded: Mapping | None = None) -> dic
     sizes: dict[str, dict] = {}
     ci = None
     for episodes, (preset, all_cells) in loaded.items():
-        cells = [c for c in all_cells if SUITE in c.get("evals", {})]
+        # the cells trained on the size's dataset: the expert's (Table I's reference row, which
+        # plans on the truth) trained on none
+        cells = [
+            c
+            for c in all_cells
+            if SUITE in c.get("evals", {}) and c["cell"]["variant"] != EXPERT_ROW
+        ]
         if not cells:
             continue
         s = summarize(cells, SUITE)
@@ -375,7 +385,7 @@ def write_scale(results_dir: str | Path, docs: str | Path) -> list[str]:
         lines += [
             f"### Table I in the paper's regime: `{preset}` on bench220",
             "",
-            table1(bench),
+            table1(bench, SCALE_TABLE1),
             "",
             f"### Table II in the paper's regime: `{preset}` on bench220",
             "",

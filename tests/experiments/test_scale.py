@@ -152,10 +152,26 @@ def test_a_size_of_two_datasets_or_budgets_is_refused(results):
 
 
 def test_host_report_carries_the_curve_and_tables_at_the_largest_bench_size(results, tmp_path):
+    # the expert's cell at the largest size: Table I's reference row, trained on no dataset; and
+    # an oracle cell, which Table I in the paper's regime carries below the paper's rows
+    expert = _cell("offline_384", "expert", 0, 384, [True] * 10, ("val", "bench220"))
+    del expert["dataset"], expert["config"]
+    _write(results, expert)
+    _write(results, _cell("offline_384", "caps_oracle", 0, 384, [False] * 10, ("val", "bench220")))
     docs = tmp_path / "docs" / "results.md"
     appendix = write_scale(results, docs)
     write_report(results, "bench", docs, appendix)
     text = docs.read_text()
+    assert set(scale_summary(results)["sizes"]["384"]["samplers"]) == {
+        "uniform",
+        "caps",
+        "caps_oracle",
+    }
+    table = text[text.index("### Table I in the paper's regime") :]
+    table = table[: table.index("Per-family")]
+    assert "| Expert (privileged rule-based) | 1 | 100.0 [100.0, 100.0] |" in table
+    assert "| CAPS, oracle clusters (family x critical) | 1 | 0.0 [0.0, 0.0] |" in table
+    assert "| CAPS, deferred (uniform first half) | – |" in table
     assert "## The paper's regime: fixed datasets of growing size" in text
     assert "### Table I in the paper's regime: `offline_384` on bench220" in text
     assert "### Table II in the paper's regime: `offline_384` on bench220" in text
