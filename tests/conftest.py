@@ -2,6 +2,7 @@
 
 import pytest
 import torch
+from runs import WarmScripts, shared_scripts
 
 
 @pytest.fixture(autouse=True)
@@ -12,6 +13,14 @@ def one_torch_thread():
     torch.set_num_threads(1)
     yield
     torch.set_num_threads(before)
+
+
+@pytest.fixture
+def scripts() -> WarmScripts:
+    """The warm interpreter of this test process (`runs.shared_scripts`): each script run forked
+    from it is still the script file as ``__main__`` in a process of its own, without paying the
+    imports."""
+    return shared_scripts()
 
 
 # The longest files, longest first (each runs whole on one pytest-xdist process, `--dist loadfile`):

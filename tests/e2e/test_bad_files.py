@@ -23,7 +23,7 @@ from pathlib import Path
 import pytest
 import torch
 from code_running import RunsCode
-from runs import COLLECT, OFFLINE_TINY, TINY, WarmScripts, run_script, run_tool, shared_scripts
+from runs import COLLECT, OFFLINE_TINY, TINY, WarmScripts, run_script, run_tool
 
 from caps_rl.checkpoint import load_tensordict
 
@@ -280,14 +280,9 @@ def _run_case(case: Case, sources: dict[str, Path], work: Path, warm: WarmScript
     }
 
 
-@pytest.fixture(scope="module")
-def warm() -> WarmScripts:
-    return shared_scripts()
-
-
 @pytest.mark.parametrize("case", CASES, ids=[c.id for c in CASES])
-def test_bad_file_is_one_clear_line_and_changes_nothing(case, sources, warm, tmp_path):
-    out = _run_case(case, sources, tmp_path / "case", warm)
+def test_bad_file_is_one_clear_line_and_changes_nothing(case, sources, scripts, tmp_path):
+    out = _run_case(case, sources, tmp_path / "case", scripts)
     res = out["res"]
     assert not out["ran_code"], "unpickling the file ran code"
     assert "Traceback" not in res.stderr + res.stdout, res.stderr[-3000:]

@@ -7,7 +7,7 @@ import os
 from pathlib import Path
 
 import pytest
-from runs import WarmScripts, run_tool, shared_scripts
+from runs import run_tool
 
 ROOT = Path(__file__).resolve().parents[2]
 SCRIPT = ROOT / "scripts" / "evaluate.py"
@@ -60,11 +60,6 @@ def test_evaluate_two_scenarios_json_and_worker_determinism(tmp_path):
         assert a["duration_s"] == pytest.approx(b["duration_s"])
 
 
-@pytest.fixture(scope="module")
-def warm() -> WarmScripts:
-    return shared_scripts()
-
-
 @pytest.mark.parametrize(
     ("args", "message"),
     [
@@ -78,13 +73,13 @@ def warm() -> WarmScripts:
         (["noise.latency_frames=-2"], "NoiseParams.latency_frames must be an integer >= 0, got -2"),
     ],
 )
-def test_bad_input_exits_nonzero_and_writes_nothing(tmp_path, warm, args, message):
+def test_bad_input_exits_nonzero_and_writes_nothing(tmp_path, scripts, args, message):
     """Each bad value is the real script file run as ``__main__`` in a process of its own, forked
     from a warm interpreter (`WarmScripts`): the imports are paid once for the table."""
     work = tmp_path / "work"
     work.mkdir()
     out = work / "results.json"
-    proc = warm.run(
+    proc = scripts.run(
         "evaluate.py",
         *args,
         f"output={out}",
