@@ -40,6 +40,9 @@ CURVE_ROWS = ("uniform", "caps", "caps_oracle", "caps_deferred")  # plotted; oth
 # Table I at the largest size: the paper's rows, then the oracle's and the deferred re-weighting's
 SCALE_TABLE1 = (*TABLE1, "caps_oracle", "caps_deferred")
 DAGGER_ROWS = ("uniform", "caps")  # DAgger against behaviour cloning: these samplers
+# data efficiency: these samplers on a quarter of the largest size against uniform on all of it
+EFFICIENCY_ROWS = ("caps", "uniform")
+EFFICIENCY_SUITES = ("val", "bench220")
 SUITE = "val"  # the curve is measured on val; Tables I and II at scale on bench220
 
 
@@ -85,7 +88,8 @@ def size_cells(results_dir: str | Path) -> dict[int, tuple[str, list[dict]]]:
 
 def scale_summary(results_dir: str | Path, loaded: Mapping | None = None) -> dict:
     """``{"suite", "ci", "sizes": {"<episodes>": {"preset", "samples", "rare_episodes", "draws",
-    "samplers": {name: {"seeds", "sr", "rare_sr", "sr_vs_uniform"}}}}, "dagger": ...}`` on val;
+    "samplers": {name: {"seeds", "sr", "rare_sr", "sr_vs_uniform"}}}}, "dagger": ...,
+    "efficiency": ...}`` on val (the efficiency also on bench220);
     ``loaded``: ``size_cells(results_dir)`` if already read."""
     loaded = size_cells(results_dir) if loaded is None else loaded
     sizes: dict[str, dict] = {}
@@ -114,7 +118,88 @@ def scale_summary(results_dir: str | Path, loaded: Mapping | None = None) -> dic
                 for name, e in s["samplers"].items()
             },
         }
-    return {"suite": SUITE, "ci": ci, "sizes": sizes, "dagger": dagger_summary(results_dir, loaded)}
+    return {
+        "suite": SUITE,
+        "ci": ci,
+        "sizes": sizes,
+        "dagger": dagger_summary(results_dir, loaded),
+        "efficiency": efficiency_summary(loaded),
+    }
+
+
+def efficiency_summary(loaded: Mapping) -> dict:
+    """Data efficiency, the paper's title claim: each sampler of ``EFFICIENCY_ROWS`` trained on a
+    quarter of the largest size's episodes against uniform trained on all of them, on each suite
+    both were evaluated on, paired by seed and scenario (uniform's own row at the quarter says how
+    much of a gap is the data's rather than the sampler's). ``{"largest", "quarter", "suites":
+    {suite: {name: {"seeds", "sr", "rare_sr", "uniform_sr", "uniform_rare_sr", "vs_uniform"}}}}``;
+    ``{}`` when the ladder has no size a quarter of the largest, or no pair of cells."""
+    if not loaded:
+        return {}
+    largest = max(loaded)
+    quarter = largest // 4
+    if largest % 4 or quarter not in loaded:
+        return {}
+
+    def by_seed(cells: Sequence[Mapping], name: str, suite: str) -> dict[int, Mapping]:
+        return {
+            c["cell"]["seed"]: c
+            for c in cells
+            if c["cell"]["variant"] == name
+            and c["cell"].get("perception", "privileged") == "privileged"
+            and suite in c.get("evals", {})
+        }
+
+    def rare(row: Mapping) -> bool:
+        return row["family"] in RARE_FAMILIES
+
+    suites: dict[str, dict] = {}
+    for suite in EFFICIENCY_SUITES:
+        base = by_seed(loaded[largest][1], "uniform", suite)
+        rows = {}
+        for name in EFFICIENCY_ROWS:
+            small = by_seed(loaded[quarter][1], name, suite)
+            seeds = sorted(set(small) & set(base))  # paired: the seeds both sizes have
+            if not seeds:
+                continue
+            a, b = [small[k] for k in seeds], [base[k] for k in seeds]
+            rows[name] = {
+                "seeds": seeds,
+                "sr": cells_ci(a, suite, "sr"),
+                "rare_sr": cells_ci(a, suite, "sr", rare),
+                "uniform_sr": cells_ci(b, suite, "sr"),
+                "uniform_rare_sr": cells_ci(b, suite, "sr", rare),
+                "vs_uniform": paired_ci(a, b, suite, "sr"),
+            }
+        if rows:
+            suites[suite] = rows
+    return {"largest": largest, "quarter": quarter, "suites": suites} if suites else {}
+
+
+def efficiency_table(efficiency: Mapping) -> str:
+    """One row per (suite, sampler): its SR on a quarter of the data against uniform's on all."""
+    q, n = efficiency["quarter"], efficiency["largest"]
+    head = [
+        "suite",
+        f"sampler at {q:,} episodes",
+        "seeds",
+        "SR % / rare SR %",
+        f"uniform at {n:,} episodes: SR % / rare SR %",
+        "difference, paired",
+    ]
+    rows = [
+        [
+            suite,
+            LABELS.get(name, name),
+            str(len(r["seeds"])),
+            f"{fmt_ci(r['sr'])} / {fmt_ci(r['rare_sr'])}",
+            f"{fmt_ci(r['uniform_sr'])} / {fmt_ci(r['uniform_rare_sr'])}",
+            fmt_ci(r["vs_uniform"]),
+        ]
+        for suite, by_name in efficiency["suites"].items()
+        for name, r in by_name.items()
+    ]
+    return md_table(head, rows)
 
 
 def _episodes_collected(cell: Mapping) -> int | None:
@@ -376,6 +461,18 @@ def write_scale(results_dir: str | Path, docs: str | Path) -> list[str]:
             "paired by seed and scenario.",
             "",
             dagger_table(summary["dagger"]),
+            "",
+        ]
+    if summary["efficiency"]:
+        lines += [
+            "### Data efficiency: a quarter of the data against all of it",
+            "",
+            "The paper's title claim: a sampler trained on a quarter of the largest dataset's "
+            "episodes (a prefix of it) against uniform trained on all of them, paired by seed and "
+            "scenario; uniform's own row at the quarter says how much of a gap the data alone "
+            "makes.",
+            "",
+            efficiency_table(summary["efficiency"]),
             "",
         ]
     largest = _largest_bench(loaded)

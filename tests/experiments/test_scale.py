@@ -9,9 +9,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from caps_rl.experiments.report import write_report
+from caps_rl.experiments.report import fmt_ci, write_report
 from caps_rl.experiments.scale import (
     dagger_table,
+    efficiency_table,
     scale_summary,
     scale_table,
     size_presets,
@@ -111,6 +112,36 @@ def test_dagger_rows_pair_a_continual_preset_with_the_offline_size_of_as_many_ep
     )
 
 
+def test_efficiency_pairs_a_quarter_of_the_data_with_uniform_on_all_of_it(results):
+    """96 is a quarter of 384: caps and uniform at 96 against uniform at 384, paired by seed, on
+    each suite both sizes ran (val only: the 96 cells lack bench220); a cell of another
+    perception or a seed the largest size lacks is left out; no quarter size, no rows."""
+    for seed in range(3):  # uniform at 384 now fails every scenario
+        _write(
+            results, _cell("offline_384", "uniform", seed, 384, [False] * 10, ("val", "bench220"))
+        )
+    small = scale_summary(results)["sizes"]["96"]["samplers"]["caps"]  # seeds 0 to 2
+    _write(results, _cell("offline_96", "caps", 9, 96, [True] * 10))  # no seed 9 at 384
+    noisy = _cell("offline_96", "caps", 0, 96, [True] * 10)
+    noisy["cell"]["perception"] = "noisy"
+    (results / "offline_96" / "caps_noisy_seed0.json").write_text(json.dumps(noisy))
+    e = scale_summary(results)["efficiency"]
+    assert e["largest"] == 384 and e["quarter"] == 96 and list(e["suites"]) == ["val"]
+    assert set(e["suites"]["val"]) == {"caps", "uniform"}
+    caps = e["suites"]["val"]["caps"]
+    assert caps["seeds"] == [0, 1, 2] and caps["uniform_sr"] == [0.0, 0.0, 0.0]
+    assert caps["sr"] == small["sr"] and caps["rare_sr"] == small["rare_sr"]
+    assert caps["vs_uniform"][0] == pytest.approx(small["sr"][0]) and caps["vs_uniform"][1] > 0
+    assert e["suites"]["val"]["uniform"]["vs_uniform"][0] == pytest.approx(small["sr"][0])
+    table = efficiency_table(e)
+    assert "| suite | sampler at 96 episodes | seeds |" in table
+    assert f"| val | CAPS | 3 | {fmt_ci(small['sr'])} / {fmt_ci(small['rare_sr'])} |" in table
+    for p in (results / "offline_96").iterdir():
+        p.unlink()
+    (results / "offline_96").rmdir()
+    assert scale_summary(results)["efficiency"] == {}
+
+
 def test_sizes_are_the_offline_size_presets_smallest_first(results):
     assert size_presets(results) == {96: "offline_96", 384: "offline_384"}
     assert size_presets(results / "missing") == {}
@@ -176,6 +207,7 @@ def test_host_report_carries_the_curve_and_tables_at_the_largest_bench_size(resu
     assert "### Table I in the paper's regime: `offline_384` on bench220" in text
     assert "### Table II in the paper's regime: `offline_384` on bench220" in text
     assert "What stage II drew at 384 episodes (`offline_384`)" in text
+    assert "### Data efficiency: a quarter of the data against all of it" in text
     assert "| CAPS | 0.1 | 0.05 | 9 | – | 2 | – |" in text  # clusters: mean over seeds
     assert (docs.parent / "scale_val_sr.png").stat().st_size > 0
     on_disk = json.loads((results / "scale" / "summary.json").read_text())
