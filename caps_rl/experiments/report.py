@@ -61,6 +61,7 @@ LABELS = {
     # the data-scale study's two more rows (caps_rl/experiments/scale.py)
     "caps_oracle": "CAPS, oracle clusters (family x critical)",
     "caps_deferred": "CAPS, deferred (uniform first half)",
+    "caps_expert": "CAPS, stage I on the expert's plan",  # the stage I design the clusters chose
 }
 METRICS = ("sr", "ds", "rc", "collision", "timeout", "completion_time_s", "min_ttc_s")
 EXPERT_ROW = "expert"  # rule-based: no paired comparison with a learned baseline

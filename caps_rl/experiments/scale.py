@@ -36,12 +36,14 @@ from caps_rl.sim.scenarios import RARE_FAMILIES
 SCALE_DIR = "scale"  # results/scale/summary.json
 SCALE_PRESET = re.compile(r"offline_(\d+)")  # a size's grid preset: offline_<episodes>
 HOST_PRESET = "bench"  # whose report (docs/results.md) carries the study
-CURVE_ROWS = ("uniform", "caps", "caps_oracle", "caps_deferred")  # plotted; others only tabulated
-# Table I at the largest size: the paper's rows, then the oracle's and the deferred re-weighting's
-SCALE_TABLE1 = (*TABLE1, "caps_oracle", "caps_deferred")
+# plotted; others only tabulated. caps_expert: the stage I design results/clusters/ chose
+CURVE_ROWS = ("uniform", "caps", "caps_expert", "caps_oracle", "caps_deferred")
+# Table I at the largest size: the paper's rows, then the chosen stage I design's, the oracle's and
+# the deferred re-weighting's
+SCALE_TABLE1 = (*TABLE1, "caps_expert", "caps_oracle", "caps_deferred")
 DAGGER_ROWS = ("uniform", "caps")  # DAgger against behaviour cloning: these samplers
 # data efficiency: these samplers on a quarter of the largest size against uniform on all of it
-EFFICIENCY_ROWS = ("caps", "uniform")
+EFFICIENCY_ROWS = ("caps", "caps_expert", "uniform")
 EFFICIENCY_SUITES = ("val", "bench220")
 SUITE = "val"  # the curve is measured on val; Tables I and II at scale on bench220
 

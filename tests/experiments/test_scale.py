@@ -203,6 +203,7 @@ def test_host_report_carries_the_curve_and_tables_at_the_largest_bench_size(resu
     assert "| Expert (privileged rule-based) | 1 | 100.0 [100.0, 100.0] |" in table
     assert "| CAPS, oracle clusters (family x critical) | 1 | 0.0 [0.0, 0.0] |" in table
     assert "| CAPS, deferred (uniform first half) | – |" in table
+    assert "| CAPS, stage I on the expert's plan | – |" in table
     assert "## The paper's regime: fixed datasets of growing size" in text
     assert "### Table I in the paper's regime: `offline_384` on bench220" in text
     assert "### Table II in the paper's regime: `offline_384` on bench220" in text
