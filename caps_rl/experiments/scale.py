@@ -44,7 +44,7 @@ SCALE_TABLE1 = (*TABLE1, "caps_expert", "caps_oracle", "caps_deferred")
 DAGGER_ROWS = ("uniform", "caps")  # DAgger against behaviour cloning: these samplers
 # data efficiency: these samplers on a quarter of the largest size against uniform on all of it
 EFFICIENCY_ROWS = ("caps", "caps_expert", "uniform")
-EFFICIENCY_SUITES = ("val", "bench220")
+PAIRED_SUITES = ("val", "bench220")  # the suites of the paired rows: data efficiency, DAgger - BC
 SUITE = "val"  # the curve is measured on val; Tables I and II at scale on bench220
 
 
@@ -156,7 +156,7 @@ def efficiency_summary(loaded: Mapping) -> dict:
         return row["family"] in RARE_FAMILIES
 
     suites: dict[str, dict] = {}
-    for suite in EFFICIENCY_SUITES:
+    for suite in PAIRED_SUITES:
         base = by_seed(loaded[largest][1], "uniform", suite)
         rows = {}
         for name in EFFICIENCY_ROWS:
@@ -215,9 +215,10 @@ def _episodes_collected(cell: Mapping) -> int | None:
 def dagger_summary(results_dir: str | Path, loaded: Mapping | None = None) -> dict:
     """DAgger against behaviour cloning at equal labels: every continual preset whose cells
     collected as many episodes (every visited state expert-labelled) as an offline size holds,
-    beside that size. ``{"<episodes>": {"continual": preset, "offline": preset,
-    "samplers": {name: {"seeds", "dagger_samples", "bc_samples", "dagger_sr", "bc_sr",
-    "dagger_vs_bc"}}}}`` on val; ``dagger_vs_bc`` paired by seed and scenario."""
+    beside that size. ``{"<episodes>": {"continual": preset, "offline": preset, "suites":
+    {suite: {name: {"seeds", "dagger_samples", "bc_samples", "dagger_sr", "bc_sr",
+    "dagger_vs_bc"}}}}}`` on val and on bench220 (``PAIRED_SUITES``) where both sides ran it;
+    ``dagger_vs_bc`` paired by seed and scenario."""
     loaded = size_cells(results_dir) if loaded is None else loaded
     out: dict[str, dict] = {}
     folder = Path(results_dir)
@@ -236,45 +237,58 @@ def dagger_summary(results_dir: str | Path, loaded: Mapping | None = None) -> di
             if episodes not in loaded:
                 continue
             offline_preset, offline = loaded[episodes]
-            rows = {}
-            for name in DAGGER_ROWS:
-                bc = {
-                    c["cell"]["seed"]: c
-                    for c in offline
-                    if c["cell"]["variant"] == name and SUITE in c.get("evals", {})
-                }
-                dagger = {
-                    c["cell"]["seed"]: c
-                    for c in cells
-                    if c["cell"]["variant"] == name and _episodes_collected(c) == episodes
-                }
-                seeds = sorted(set(bc) & set(dagger))  # paired: the seeds both have
-                if not seeds:
-                    continue
-                dagger, bc = [dagger[k] for k in seeds], [bc[k] for k in seeds]
-                rows[name] = {
-                    "seeds": [c["cell"]["seed"] for c in dagger],
-                    "dagger_samples": round(
-                        sum(c["history"][-1]["buffer"] for c in dagger) / len(dagger)
-                    ),
-                    "bc_samples": bc[0]["dataset"]["samples"],
-                    "dagger_sr": cells_ci(dagger, SUITE, "sr"),
-                    "bc_sr": cells_ci(bc, SUITE, "sr"),
-                    "dagger_vs_bc": paired_ci(dagger, bc, SUITE, "sr"),
-                }
-            if rows:
+            suites = {
+                suite: rows
+                for suite in PAIRED_SUITES
+                if (rows := _dagger_rows(cells, offline, episodes, suite))
+            }
+            if suites:
                 out[str(episodes)] = {
                     "continual": preset_dir.name,
                     "offline": offline_preset,
-                    "samplers": rows,
+                    "suites": suites,
                 }
     return out
 
 
+def _dagger_rows(cells: list, offline: list, episodes: int, suite: str) -> dict:
+    """DAGGER_ROWS' rows on one suite: the seeds whose continual and offline cells both ran it."""
+    rows = {}
+    for name in DAGGER_ROWS:
+        bc = {
+            c["cell"]["seed"]: c
+            for c in offline
+            if c["cell"]["variant"] == name and suite in c.get("evals", {})
+        }
+        dagger = {
+            c["cell"]["seed"]: c
+            for c in cells
+            if c["cell"]["variant"] == name
+            and _episodes_collected(c) == episodes
+            and suite in c.get("evals", {})
+        }
+        seeds = sorted(set(bc) & set(dagger))  # paired: the seeds both have
+        if not seeds:
+            continue
+        dagger_cells, bc_cells = [dagger[k] for k in seeds], [bc[k] for k in seeds]
+        rows[name] = {
+            "seeds": seeds,
+            "dagger_samples": round(
+                sum(c["history"][-1]["buffer"] for c in dagger_cells) / len(seeds)
+            ),
+            "bc_samples": bc_cells[0]["dataset"]["samples"],
+            "dagger_sr": cells_ci(dagger_cells, suite, "sr"),
+            "bc_sr": cells_ci(bc_cells, suite, "sr"),
+            "dagger_vs_bc": paired_ci(dagger_cells, bc_cells, suite, "sr"),
+        }
+    return rows
+
+
 def dagger_table(dagger: Mapping) -> str:
-    """One row per (size, sampler): the continual and the offline cell's labels and val SR."""
+    """One row per (size, suite, sampler): the continual and the offline cell's labels and SR."""
     head = [
         "episodes",
+        "suite",
         "sampler",
         "seeds",
         "DAgger (continual): samples / SR %",
@@ -284,6 +298,7 @@ def dagger_table(dagger: Mapping) -> str:
     rows = [
         [
             f"{int(e):,}",
+            suite,
             LABELS.get(name, name),
             str(len(r["seeds"])),
             f"`{d['continual']}`: {r['dagger_samples']:,} / {fmt_ci(r['dagger_sr'])}",
@@ -291,7 +306,8 @@ def dagger_table(dagger: Mapping) -> str:
             fmt_ci(r["dagger_vs_bc"]),
         ]
         for e, d in dagger.items()
-        for name, r in d["samplers"].items()
+        for suite, by_name in d["suites"].items()
+        for name, r in by_name.items()
     ]
     return md_table(head, rows)
 
@@ -455,7 +471,7 @@ def write_scale(results_dir: str | Path, docs: str | Path) -> list[str]:
             ]
     if summary["dagger"]:
         lines += [
-            "### DAgger against behaviour cloning at equal labels (val)",
+            "### DAgger against behaviour cloning at equal labels",
             "",
             "A continual preset's cells (the learner drives, mixed with the expert, and every "
             "visited state is expert-labelled) beside the offline size that holds as many "

@@ -80,9 +80,9 @@ def results(tmp_path) -> Path:
     return out
 
 
-def _continual(variant: str, seed: int, rounds: int, per_round: int, wins) -> dict:
+def _continual(variant: str, seed: int, rounds: int, per_round: int, wins, suites=("val",)) -> dict:
     """A continual cell of the `bench` preset: rounds x per_round episodes collected."""
-    cell = _cell("bench", variant, seed, 0, wins)
+    cell = _cell("bench", variant, seed, 0, wins, suites)
     del cell["dataset"]
     cell["config"] = {"rounds": rounds, "collect": {"episodes_per_round": per_round}}
     cell["history"] = [{"round": r, "buffer": 1000 * (r + 1) + seed} for r in range(rounds)]
@@ -91,25 +91,54 @@ def _continual(variant: str, seed: int, rounds: int, per_round: int, wins) -> di
 
 def test_dagger_rows_pair_a_continual_preset_with_the_offline_size_of_as_many_episodes(results):
     """bench's cells of 2 x 48 = 96 episodes sit beside offline_96 (seeds both have, paired);
-    a continual cell of another episode count or a seed the offline size lacks is left out."""
+    a continual cell of another episode count or a seed the offline size lacks is left out.
+    Cells of 8 x 48 = 384 episodes sit beside offline_384 on each suite both sides ran (val and
+    bench220 there; one DAgger seed without bench220 is left out of that suite's row)."""
     rng = np.random.default_rng(1)
     for seed in range(3):
         _write(results, _continual("uniform", seed, 2, 48, [True] * 10))  # 10 of 10 succeed
+        suites = ("val", "bench220") if seed < 2 else ("val",)
+        _write(results, _continual("caps", seed, 8, 48, [False] * 10, suites))  # 0 of 10
     _write(results, _continual("uniform", 7, 2, 48, [False] * 10))  # no BC cell of seed 7
-    _write(results, _continual("caps", 0, 3, 48, rng.random(10) < 0.5))  # 144 episodes: no size
+    _write(results, _continual("caps", 5, 3, 48, rng.random(10) < 0.5))  # 144 episodes: no size
     (results / "sizing").mkdir()
     (results / "sizing" / "val_curve_seed0.json").write_text('{"runs": {}}')  # not a cell
-    dagger = scale_summary(results)["dagger"]
-    assert list(dagger) == ["96"] and dagger["96"]["continual"] == "bench"
-    row = dagger["96"]["samplers"]["uniform"]
-    assert dagger["96"]["offline"] == "offline_96" and set(dagger["96"]["samplers"]) == {"uniform"}
+    summary = scale_summary(results)
+    dagger = summary["dagger"]
+    assert list(dagger) == ["96", "384"] and dagger["96"]["continual"] == "bench"
+    assert dagger["96"]["offline"] == "offline_96" and list(dagger["96"]["suites"]) == ["val"]
+    assert set(dagger["96"]["suites"]["val"]) == {"uniform"}
+    row = dagger["96"]["suites"]["val"]["uniform"]
     assert row["seeds"] == [0, 1, 2] and row["dagger_samples"] == 2001
     assert row["bc_samples"] == 62 * 96 and row["dagger_sr"][0] == 100.0
-    bc = scale_summary(results)["sizes"]["96"]["samplers"]["uniform"]["sr"][0]
+    bc = summary["sizes"]["96"]["samplers"]["uniform"]["sr"][0]
     assert row["dagger_vs_bc"][0] == pytest.approx(100.0 - bc)
-    assert "| 96 | Uniform (no clustering) | 3 | `bench`: 2,001 / 100.0 [100.0, 100.0] |" in (
-        dagger_table(dagger)
+    large = dagger["384"]["suites"]
+    assert dagger["384"]["offline"] == "offline_384" and list(large) == ["val", "bench220"]
+    assert large["val"]["caps"]["seeds"] == [0, 1, 2] and large["bench220"]["caps"]["seeds"] == [
+        0,
+        1,
+    ]
+    assert large["bench220"]["caps"]["dagger_sr"][0] == 0.0
+    bc_bench = [
+        np.mean(
+            [
+                r["success"]
+                for r in json.loads((results / "offline_384" / f"caps_seed{s}.json").read_text())[
+                    "evals"
+                ]["bench220"]["scenarios"]
+            ]
+        )
+        * 100
+        for s in (0, 1)
+    ]
+    assert large["bench220"]["caps"]["dagger_vs_bc"][0] == pytest.approx(-np.mean(bc_bench))
+    table = dagger_table(dagger)
+    assert (
+        "| 96 | val | Uniform (no clustering) | 3 | `bench`: 2,001 / 100.0 [100.0, 100.0] |"
+        in table
     )
+    assert "| 384 | bench220 | CAPS | 2 | `bench`: 8,000 / 0.0 [0.0, 0.0] |" in table
 
 
 def test_efficiency_pairs_a_quarter_of_the_data_with_uniform_on_all_of_it(results):
