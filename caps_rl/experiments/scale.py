@@ -129,6 +129,18 @@ def scale_summary(results_dir: str | Path, loaded: Mapping | None = None) -> dic
     }
 
 
+def _by_seed(cells: Sequence[Mapping], name: str, suite: str) -> dict[int, Mapping]:
+    """seed -> the privileged-perception cell of sampler ``name`` evaluated on ``suite``: one
+    side of a paired row (data efficiency, DAgger - BC)."""
+    return {
+        c["cell"]["seed"]: c
+        for c in cells
+        if c["cell"]["variant"] == name
+        and c["cell"].get("perception", "privileged") == "privileged"
+        and suite in c.get("evals", {})
+    }
+
+
 def efficiency_summary(loaded: Mapping) -> dict:
     """Data efficiency, the paper's title claim: each sampler of ``EFFICIENCY_ROWS`` trained on a
     quarter of the largest size's episodes against uniform trained on all of them, on each suite
@@ -143,24 +155,15 @@ def efficiency_summary(loaded: Mapping) -> dict:
     if largest % 4 or quarter not in loaded:
         return {}
 
-    def by_seed(cells: Sequence[Mapping], name: str, suite: str) -> dict[int, Mapping]:
-        return {
-            c["cell"]["seed"]: c
-            for c in cells
-            if c["cell"]["variant"] == name
-            and c["cell"].get("perception", "privileged") == "privileged"
-            and suite in c.get("evals", {})
-        }
-
     def rare(row: Mapping) -> bool:
         return row["family"] in RARE_FAMILIES
 
     suites: dict[str, dict] = {}
     for suite in PAIRED_SUITES:
-        base = by_seed(loaded[largest][1], "uniform", suite)
+        base = _by_seed(loaded[largest][1], "uniform", suite)
         rows = {}
         for name in EFFICIENCY_ROWS:
-            small = by_seed(loaded[quarter][1], name, suite)
+            small = _by_seed(loaded[quarter][1], name, suite)
             seeds = sorted(set(small) & set(base))  # paired: the seeds both sizes have
             if not seeds:
                 continue
@@ -254,19 +257,9 @@ def dagger_summary(results_dir: str | Path, loaded: Mapping | None = None) -> di
 def _dagger_rows(cells: list, offline: list, episodes: int, suite: str) -> dict:
     """DAGGER_ROWS' rows on one suite: the seeds whose continual and offline cells both ran it."""
     rows = {}
+    collected = [c for c in cells if _episodes_collected(c) == episodes]
     for name in DAGGER_ROWS:
-        bc = {
-            c["cell"]["seed"]: c
-            for c in offline
-            if c["cell"]["variant"] == name and suite in c.get("evals", {})
-        }
-        dagger = {
-            c["cell"]["seed"]: c
-            for c in cells
-            if c["cell"]["variant"] == name
-            and _episodes_collected(c) == episodes
-            and suite in c.get("evals", {})
-        }
+        bc, dagger = _by_seed(offline, name, suite), _by_seed(collected, name, suite)
         seeds = sorted(set(bc) & set(dagger))  # paired: the seeds both have
         if not seeds:
             continue
